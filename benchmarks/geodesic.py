@@ -1,0 +1,117 @@
+"""Speed and memory of the geodesic core, as ratios against an FFT round trip of the same field.
+
+For each case (2D 128^2 batch 32, 3D 64^3 batch 1, 3D 128^3 batch 1) and each shooting method
+this prints: ms per ``shoot`` (10 steps), ms per step, the step time divided by the time of
+one bare ``rfftn`` + ``irfftn`` round trip of the same field (measured in the same process),
+ms per ``integrate``, and the peak resident memory of the case (each case runs in its own
+subprocess, so ``ru_maxrss`` is that case's peak; on CUDA ``max_memory_allocated``).
+
+    python benchmarks/geodesic.py                 # all cases, CPU, float32
+    python benchmarks/geodesic.py --cases 2d      # one case
+    python benchmarks/geodesic.py --device cuda
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import resource
+import sys
+import time
+
+CASES = {
+    "2d": ((128, 128), 32),
+    "3d64": ((64, 64, 64), 1),
+    "3d128": ((128, 128, 128), 1),
+}
+METHODS = ("euler", "rk4", "lagrangian")
+
+
+def _timeit(fn, device, repeats):
+    import torch
+
+    fn()  # warm-up: plans, symbol caches, allocator
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        best = min(best, time.perf_counter() - t0)
+    return best * 1e3
+
+
+def _run_case(name, device_name, repeats, steps, queue):
+    import torch
+
+    from monai_igg.geodesic import FluidMetric, integrate, shoot
+
+    device = torch.device(device_name)
+    shape, batch = CASES[name]
+    metric = FluidMetric(alpha=3.0, gamma=1.0, power=3)
+    g = torch.Generator().manual_seed(0)
+    v0 = metric.random_velocity(batch, shape, 3.0, generator=g).to(device)
+    dims = tuple(range(2, v0.ndim))
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    out = {"case": name, "shape": list(shape), "batch": batch, "threads": torch.get_num_threads()}
+    with torch.no_grad():
+        out["fft_ms"] = _timeit(
+            lambda: torch.fft.irfftn(torch.fft.rfftn(v0, dim=dims), s=shape, dim=dims), device, repeats
+        )
+        for method in METHODS:
+            if device.type == "cuda":
+                torch.cuda.reset_peak_memory_stats()
+            ms = _timeit(lambda m=method: shoot(v0, metric, num_steps=steps, method=m), device, repeats)
+            out[method] = {"shoot_ms": ms, "step_ms": ms / steps, "step_over_fft": ms / steps / out["fft_ms"]}
+            if device.type == "cuda":
+                out[method]["peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
+        vs = shoot(v0, metric, num_steps=steps, method="rk4")
+        out["integrate_ms"] = _timeit(lambda: integrate(vs), device, repeats)
+        out["integrate_step_over_fft"] = out["integrate_ms"] / steps / out["fft_ms"]
+        out["field_mb"] = v0.numel() * v0.element_size() / 2**20
+    if device.type == "cuda":
+        out["peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    else:
+        out["peak_mb"] = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
+    queue.put(out)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--json", help="also write the results to this file")
+    args = parser.parse_args(argv)
+    ctx = mp.get_context("spawn")
+    results = []
+    for name in args.cases:
+        q = ctx.Queue()
+        p = ctx.Process(target=_run_case, args=(name, args.device, args.repeats, args.steps, q))
+        p.start()
+        res = q.get()
+        p.join()
+        results.append(res)
+        shape = "x".join(map(str, res["shape"]))
+        print(
+            f"\n{name}: {shape} batch {res['batch']} float32 on {args.device} ({res['threads']} threads); "
+            f"field {res['field_mb']:.1f} MB; FFT round trip {res['fft_ms']:.2f} ms; "
+            f"case peak memory +{res['peak_mb']:.0f} MB"
+        )
+        print(f"  {'method':<11}{'shoot ms':>10}{'step ms':>10}{'step/FFT':>10}")
+        for m in METHODS:
+            r = res[m]
+            print(f"  {m:<11}{r['shoot_ms']:>10.1f}{r['step_ms']:>10.2f}{r['step_over_fft']:>10.2f}")
+        print(f"  integrate {res['integrate_ms']:>11.1f} ms   per step / FFT {res['integrate_step_over_fft']:.2f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

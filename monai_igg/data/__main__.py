@@ -1,0 +1,185 @@
+"""Command line of ``monai_igg.data``.
+
+    python -m monai_igg.data simulate-brain --out DIR --spatial-dims 2 --size 64 --num-subjects 8 --seed 0
+    python -m monai_igg.data simulate-plants --out DIR --num-plants 3 --size 128 --seed 0
+    python -m monai_igg.data oasis-datalist --csv sessions.csv --root DIR --out datalist.json
+    python -m monai_igg.data komatsuna-datalist --root DIR --out datalist.json
+    python -m monai_igg.data export-template --spatial-dims 2 --size 128 --out DIR
+
+Errors in the inputs (missing columns or files, unknown labels, corrupt files) print one line naming
+the problem and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+from .io import DataLoadError
+
+__all__ = ["main", "build_parser"]
+
+
+def _fractions(args) -> tuple:
+    val, test = float(args.val_fraction), float(args.test_fraction)
+    return (1.0 - val - test, val, test)
+
+
+def _add_split(p: argparse.ArgumentParser, val: float, test: float) -> None:
+    p.add_argument("--val-fraction", type=float, default=val, help="fraction of subjects for validation")
+    p.add_argument("--test-fraction", type=float, default=test, help="fraction of subjects for test")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m monai_igg.data", description="monai-igg data tools")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("simulate-brain", help="simulate a longitudinal brain cohort with ground-truth geodesics")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--spatial-dims", type=int, default=2, choices=(2, 3))
+    p.add_argument("--size", type=int, default=64)
+    p.add_argument("--num-subjects", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--num-steps", type=int, default=10, help="geodesic time steps T")
+    p.add_argument("--method", default="rk4", choices=("euler", "rk4", "lagrangian"), help="EPDiff integrator")
+    p.add_argument("--num-followups", type=int, nargs=2, default=(1, 3), metavar=("MIN", "MAX"))
+    p.add_argument("--noise-std", type=float, default=0.01)
+    p.add_argument("--no-velocities", action="store_true", help="do not write the full geodesics")
+    p.add_argument("--overwrite", action="store_true", help="regenerate even if a matching cohort exists")
+    _add_split(p, 0.1, 0.1)
+
+    p = sub.add_parser("simulate-plants", help="procedural rosette growth in the Komatsuna layout")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--num-plants", type=int, default=3)
+    p.add_argument("--size", type=int, default=128)
+    p.add_argument("--num-days", type=int, default=3)
+    p.add_argument("--steps-per-day", type=int, default=6)
+    p.add_argument("--hours-per-step", type=float, default=4.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true")
+    _add_split(p, 0.0, 0.0)
+
+    p = sub.add_parser("oasis-datalist", help="baseline -> follow-up datalist from an OASIS-3-like sessions CSV")
+    p.add_argument("--csv", required=True, type=Path)
+    p.add_argument("--root", required=True, type=Path, help="folder that relative image paths are relative to")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-check-files", action="store_true", help="do not require the images to exist")
+    p.add_argument("--diagnosis-labels", default="CN,MCI,AD", help="comma-separated vocabulary")
+    _add_split(p, 0.1, 0.1)
+
+    p = sub.add_parser("komatsuna-datalist", help="(frame, later frame, hours) datalist from a Komatsuna folder")
+    p.add_argument("--root", required=True, type=Path, help="folder holding multi_label/")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--pairing", default="first", choices=("first", "consecutive", "all"))
+    p.add_argument("--hours-per-day", type=float, default=24.0, help="hours per CCC unit")
+    p.add_argument("--hours-per-step", type=float, default=4.0, help="hours per DD unit")
+    p.add_argument("--max-interval-hours", type=float, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    _add_split(p, 0.0, 0.0)
+
+    p = sub.add_parser("export-template", help="write the embedded MNI template maps at a size as NIfTI")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--spatial-dims", type=int, default=2, choices=(2, 3))
+    p.add_argument("--size", type=int, default=None)
+    return parser
+
+
+def _run(args) -> str:
+    if args.command == "simulate-brain":
+        from .simulate import simulate_brain_cohort
+
+        path = simulate_brain_cohort(
+            args.out,
+            spatial_dims=args.spatial_dims,
+            size=args.size,
+            num_subjects=args.num_subjects,
+            seed=args.seed,
+            num_steps=args.num_steps,
+            method=args.method,
+            num_followups=tuple(args.num_followups),
+            noise_std=args.noise_std,
+            save_velocities=not args.no_velocities,
+            fractions=_fractions(args),
+            overwrite=args.overwrite,
+        )
+        doc = json.loads(Path(path).read_text())
+        n = sum(len(doc.get(s, [])) for s in ("training", "validation", "test"))
+        return f"{path}: {n} pairs from {args.num_subjects} subjects"
+    if args.command == "simulate-plants":
+        from .plants import simulate_plant_growth
+
+        gt = simulate_plant_growth(
+            args.out,
+            num_plants=args.num_plants,
+            size=args.size,
+            num_days=args.num_days,
+            steps_per_day=args.steps_per_day,
+            hours_per_step=args.hours_per_step,
+            seed=args.seed,
+            fractions=_fractions(args),
+            overwrite=args.overwrite,
+        )
+        return f"{gt['datalist']}: {len(gt['plants'])} plants; ground truth in {Path(args.out) / 'ground_truth.json'}"
+    if args.command == "oasis-datalist":
+        from .oasis import oasis_datalist
+
+        labels = tuple(s.strip() for s in args.diagnosis_labels.split(",") if s.strip())
+        splits = oasis_datalist(
+            args.csv,
+            args.root,
+            args.out,
+            fractions=_fractions(args),
+            seed=args.seed,
+            check_files=not args.no_check_files,
+            diagnosis_labels=labels,
+        )
+        counts = ", ".join(f"{k}: {len(v)}" for k, v in splits.items())
+        return f"{args.out}: {counts}"
+    if args.command == "komatsuna-datalist":
+        from .datalist import split_subjects, write_datalist
+        from .komatsuna import komatsuna_pairs
+
+        entries = komatsuna_pairs(
+            args.root,
+            pairing=args.pairing,
+            max_interval_hours=args.max_interval_hours,
+            hours_per_day=args.hours_per_day,
+            hours_per_step=args.hours_per_step,
+        )
+        splits = split_subjects(entries, fractions=_fractions(args), seed=args.seed)
+        write_datalist(
+            args.out,
+            splits["training"],
+            splits["validation"],
+            splits["test"],
+            metadata={"name": f"Komatsuna pairs from {args.root}", "task": "plant", "pairing": args.pairing},
+        )
+        return f"{args.out}: {len(entries)} pairs"
+    if args.command == "export-template":
+        from .io import save_image
+        from .template import TEMPLATE_KEYS, load_template, template_license
+
+        maps = load_template(args.spatial_dims, args.size, keys=TEMPLATE_KEYS)
+        for k, v in maps.items():
+            save_image(v, Path(args.out) / f"template_{k}.nii.gz")
+        (Path(args.out) / "LICENSE_MNI.txt").write_text(template_license())
+        return f"{args.out}: {', '.join(maps)} at {tuple(maps['image'].shape[1:])}"
+    raise ValueError(f"unknown command {args.command!r}")  # argparse prevents this
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        print(_run(args))
+    except (ValueError, FileNotFoundError, DataLoadError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,443 @@
+"""Datasets of longitudinal pairs on top of MONAI's caching datasets.
+
+Each item is a dict:
+
+- ``"source"``, ``"target"``: images, channel-first ``MetaTensor`` ``(C, *S)`` with their affines
+  (brain: NIfTI etc. through MONAI's ``LoadImage``; plant: the RGB label PNG as ``(3, H, W)`` in [0, 1]);
+- ``"source_label"``, ``"target_label"``: ``(1, *S)`` int64 leaf labels (plants; brains when the entry
+  gives label files);
+- ``"text"``: the entry's ``text`` or one built from its metadata (templates are arguments);
+- ``"covariates"``: float32 vector, see :func:`encode_covariates`; names in ``dataset.covariate_names``;
+- ``"velocity"``: ground-truth geodesic ``(T+1, D, *S)`` when the entry has one (``"v0"`` and
+  ``"detjac"`` likewise);
+- the entry's metadata (``subject``, ``age``, ``sex``, ``diagnosis``, ``interval_years`` ...).
+
+Loading errors name the file and the entry: a missing file (``FileNotFoundError``), an unreadable or
+corrupt file, e.g. a truncated ``.nii.gz`` (:class:`~monai_igg.data.io.DataLoadError`), NaN / Inf voxels
+(``DataLoadError``; or ``nan_policy="replace"`` to set them to ``nan_value``), source / target shapes that
+disagree after the transforms (``ValueError``).
+
+**Covariate encoding.** Brain (task ``"brain"``), length ``3 + len(diagnosis_labels)``::
+
+    [interval_years, (age - age_center) / age_scale, sex (M = 1, F = 0), one-hot(diagnosis)...]
+
+(defaults ``age_center = 70``, ``age_scale = 10``; the one-hot follows ``diagnosis_labels``, default
+``CN, MCI, AD``). Plant (task ``"plant"``), length 1: ``[interval_hours / hours_scale]`` (default
+``hours_scale = 24``: the interval in days).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Union
+
+import numpy as np
+import torch
+from monai.data import CacheDataset, MetaTensor, PersistentDataset
+from monai.transforms import Compose, MapTransform
+
+from .datalist import DEFAULT_DIAGNOSES, load_longitudinal_datalist, validate_entry
+from .io import NAN_POLICIES, DataLoadError, describe_entry, load_field, load_image
+from .komatsuna import decode_label_png
+
+__all__ = [
+    "DEFAULT_TEXT_TEMPLATES",
+    "DEFAULT_DIAGNOSIS_TEXT",
+    "covariate_names",
+    "encode_covariates",
+    "build_text",
+    "LoadLongitudinald",
+    "LongitudinalDataset",
+    "PersistentLongitudinalDataset",
+]
+
+PathLike = Union[str, os.PathLike]
+DEFAULT_TEXT_TEMPLATES = {
+    "brain": "{age:.0f}-year-old {sex_text}, {diagnosis_text}; follow-up after {interval_years:.1f} years.",
+    "plant": "Komatsuna plant {subject}; growth over {interval_hours:.0f} hours.",
+}
+DEFAULT_DIAGNOSIS_TEXT = {"CN": "cognitively normal", "MCI": "mild cognitive impairment", "AD": "Alzheimer's disease"}
+_SEX_TEXT = {"M": "male", "F": "female"}
+
+
+def covariate_names(task: str = "brain", diagnosis_labels: Sequence[str] = DEFAULT_DIAGNOSES) -> List[str]:
+    """Names of the entries of :func:`encode_covariates`' vector."""
+    if task == "brain":
+        return ["interval_years", "age_scaled", "sex_male"] + [f"diagnosis_{d}" for d in diagnosis_labels]
+    if task == "plant":
+        return ["interval_scaled"]
+    raise ValueError(f"`task` must be 'brain' or 'plant', got {task!r}.")
+
+
+def encode_covariates(
+    entry: Mapping[str, Any],
+    task: str = "brain",
+    diagnosis_labels: Sequence[str] = DEFAULT_DIAGNOSES,
+    age_center: float = 70.0,
+    age_scale: float = 10.0,
+    hours_scale: float = 24.0,
+) -> torch.Tensor:
+    """Numeric covariate vector of an entry (encoding in the module docstring).
+
+    Args:
+        entry: a validated entry (``sex`` in {"M", "F"}, ``diagnosis`` in ``diagnosis_labels``).
+        task: ``"brain"`` or ``"plant"``.
+        diagnosis_labels: vocabulary for the one-hot part.
+        age_center, age_scale: age normalisation.
+        hours_scale: plant interval unit in hours.
+
+    Returns:
+        float32 tensor ``(len(covariate_names(task, diagnosis_labels)),)``.
+
+    Raises:
+        ValueError: unknown task, sex or diagnosis.
+    """
+    if task == "plant":
+        return torch.tensor([float(entry["interval_hours"]) / hours_scale], dtype=torch.float32)
+    if task != "brain":
+        raise ValueError(f"`task` must be 'brain' or 'plant', got {task!r}.")
+    labels = list(diagnosis_labels)
+    if entry["diagnosis"] not in labels:
+        raise ValueError(f"unknown diagnosis {entry['diagnosis']!r}; allowed labels are {labels}.")
+    if entry["sex"] not in ("M", "F"):
+        raise ValueError(f"sex must be 'M' or 'F', got {entry['sex']!r}.")
+    onehot = [1.0 if entry["diagnosis"] == d else 0.0 for d in labels]
+    vec = [
+        float(entry["interval_years"]),
+        (float(entry["age"]) - age_center) / age_scale,
+        1.0 if entry["sex"] == "M" else 0.0,
+        *onehot,
+    ]
+    return torch.tensor(vec, dtype=torch.float32)
+
+
+def build_text(
+    entry: Mapping[str, Any],
+    task: str = "brain",
+    template: Optional[str] = None,
+    diagnosis_text: Optional[Mapping[str, str]] = None,
+) -> str:
+    """The instruction of an entry: its ``text`` if given, else ``template`` filled from its metadata.
+
+    Template fields: every entry key, plus ``sex_text`` (male / female) and ``diagnosis_text``.
+
+    Raises:
+        ValueError: the template names a field the entry lacks.
+    """
+    if entry.get("text"):
+        return str(entry["text"])
+    template = template or DEFAULT_TEXT_TEMPLATES[task]
+    fields = dict(entry)
+    if "sex" in entry:
+        fields["sex_text"] = _SEX_TEXT.get(entry["sex"], str(entry["sex"]))
+    if "diagnosis" in entry:
+        table = dict(DEFAULT_DIAGNOSIS_TEXT)
+        table.update(diagnosis_text or {})
+        fields["diagnosis_text"] = table.get(entry["diagnosis"], str(entry["diagnosis"]))
+    try:
+        return template.format(**fields)
+    except KeyError as e:
+        raise ValueError(f"text template {template!r} uses field {e} that the entry does not have.") from None
+
+
+def _unwrap(err: BaseException) -> Optional[BaseException]:
+    """The first loading error in an exception chain (MONAI wraps transform errors in RuntimeError)."""
+    seen = err
+    while seen is not None:
+        if isinstance(seen, (DataLoadError, FileNotFoundError)) or getattr(seen, "_monai_igg_entry_error", False):
+            return seen
+        seen = seen.__cause__ or seen.__context__
+    return None
+
+
+class LoadLongitudinald(MapTransform):
+    """Load a longitudinal entry (images, labels, ground truth) and add ``text`` and ``covariates``.
+
+    Args:
+        keys: image keys to load (default ``("source", "target")``).
+        task: ``"brain"`` (images via MONAI ``LoadImage``) or ``"plant"`` (RGB label PNGs).
+        diagnosis_labels: vocabulary for the covariates.
+        nan_policy: ``"error"`` or ``"replace"`` (see :func:`monai_igg.data.io.load_image`).
+        nan_value: replacement for non-finite voxels with ``nan_policy="replace"``.
+        load_ground_truth: also load ``velocity`` / ``v0`` / ``detjac`` / label files when present.
+        text_template: template for :func:`build_text` (None: :data:`DEFAULT_TEXT_TEMPLATES`).
+        diagnosis_text: wording per diagnosis label for the text.
+        age_center, age_scale, hours_scale: covariate normalisation (:func:`encode_covariates`).
+        dtype: floating dtype of images and fields.
+    """
+
+    def __init__(
+        self,
+        keys: Sequence[str] = ("source", "target"),
+        task: str = "brain",
+        diagnosis_labels: Sequence[str] = DEFAULT_DIAGNOSES,
+        nan_policy: str = "error",
+        nan_value: float = 0.0,
+        load_ground_truth: bool = True,
+        text_template: Optional[str] = None,
+        diagnosis_text: Optional[Mapping[str, str]] = None,
+        age_center: float = 70.0,
+        age_scale: float = 10.0,
+        hours_scale: float = 24.0,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        super().__init__(keys)
+        if task not in ("brain", "plant"):
+            raise ValueError(f"`task` must be 'brain' or 'plant', got {task!r}.")
+        if nan_policy not in NAN_POLICIES:
+            raise ValueError(f"`nan_policy` must be one of {NAN_POLICIES}, got {nan_policy!r}.")
+        self.task = task
+        self.diagnosis_labels = tuple(diagnosis_labels)
+        self.nan_policy = nan_policy
+        self.nan_value = nan_value
+        self.load_ground_truth = load_ground_truth
+        self.text_template = text_template
+        self.diagnosis_text = diagnosis_text
+        self.age_center, self.age_scale, self.hours_scale = age_center, age_scale, hours_scale
+        self.dtype = dtype
+
+    def _where(self, d: Mapping[str, Any], key: str) -> str:
+        return describe_entry(d.get("entry_index"), d.get("subject"), key)
+
+    def _load_plant_pair(self, d: Dict[str, Any]) -> None:
+        from .komatsuna import series_palette
+
+        paths = [d[k] for k in self.keys]
+        for k in self.keys:
+            if not Path(d[k]).is_file():
+                raise FileNotFoundError(f"label image '{d[k]}' does not exist [{self._where(d, k)}].")
+        try:
+            palette = series_palette(paths)  # leaf ids consistent between the frames of a pair
+        except DataLoadError as e:
+            raise DataLoadError(f"{e} [{describe_entry(d.get('entry_index'), d.get('subject'))}]") from e
+        for k in self.keys:
+            labels, colours = decode_label_png(d[k], palette)
+            lut = np.zeros((max(palette.values()) + 1, 3), dtype=np.float32)
+            for lab, rgb in colours.items():
+                lut[lab] = np.asarray(rgb, dtype=np.float32) / 255.0
+            rgb = torch.from_numpy(np.moveaxis(lut[labels], -1, 0).copy()).to(self.dtype)
+            img = MetaTensor(rgb)
+            img.meta["filename_or_obj"] = str(d[k])
+            d[k] = img
+            d[f"{k}_label"] = MetaTensor(torch.from_numpy(labels)[None])
+
+    def __call__(self, data: Mapping[str, Any]) -> Dict[str, Any]:
+        d = dict(data)
+        if self.task == "plant":
+            self._load_plant_pair(d)
+        else:
+            for k in self.key_iterator(d):
+                d[k] = load_image(d[k], self._where(d, k), self.nan_policy, self.nan_value, self.dtype)
+            if self.load_ground_truth:
+                for k in ("source_label", "target_label", "detjac", "source_ventricles", "target_ventricles"):
+                    if isinstance(d.get(k), str):
+                        d[k] = load_image(d[k], self._where(d, k), "error", 0.0, self.dtype)
+        if self.load_ground_truth:
+            if isinstance(d.get("velocity"), str):
+                d["velocity"] = load_field(d["velocity"], self._where(d, "velocity"), dtype=self.dtype)
+            if isinstance(d.get("v0"), str):
+                d["v0"] = load_field(d["v0"], self._where(d, "v0"), squeeze_time=True, dtype=self.dtype)
+        d["text"] = build_text(d, self.task, self.text_template, self.diagnosis_text)
+        d["covariates"] = encode_covariates(
+            d, self.task, self.diagnosis_labels, self.age_center, self.age_scale, self.hours_scale
+        )
+        return {k: v for k, v in d.items() if v is not None}  # None does not collate
+
+
+class _LongitudinalMixin:
+    """Shared set-up and error handling of the two dataset classes."""
+
+    def _prepare(
+        self,
+        data,
+        data_list_key,
+        task,
+        diagnosis_labels,
+        check_files,
+        transform,
+        loader_kwargs,
+    ):
+        if isinstance(data, (str, os.PathLike)):
+            import json
+
+            doc = json.loads(Path(data).read_text()) if Path(data).is_file() else {}
+            task = task or doc.get("task", "brain")
+            diagnosis_labels = tuple(diagnosis_labels or doc.get("diagnosis_labels") or DEFAULT_DIAGNOSES)
+            entries = load_longitudinal_datalist(
+                data, data_list_key, task=task, diagnosis_labels=diagnosis_labels, check_files=check_files
+            )
+        else:
+            task = task or "brain"
+            diagnosis_labels = tuple(diagnosis_labels or DEFAULT_DIAGNOSES)
+            entries = []
+            for i, e in enumerate(data):
+                v = validate_entry(
+                    e, i, task=task, diagnosis_labels=diagnosis_labels, check_files=check_files, source="data"
+                )
+                v.setdefault("entry_index", i)
+                entries.append(v)
+        self.task = task
+        self.diagnosis_labels = diagnosis_labels
+        self.covariate_names = covariate_names(task, diagnosis_labels)
+        loader = LoadLongitudinald(task=task, diagnosis_labels=diagnosis_labels, **loader_kwargs)
+        extra = [] if transform is None else list(transform) if isinstance(transform, (list, tuple)) else [transform]
+        if len(extra) == 1 and isinstance(extra[0], Compose):
+            extra = list(extra[0].transforms)
+        return entries, Compose([loader, *extra])
+
+    def _check_item(self, item, index):
+        items = item if isinstance(item, list) else [item]
+        for it in items:
+            s, t = it.get("source"), it.get("target")
+            if isinstance(s, torch.Tensor) and isinstance(t, torch.Tensor) and s.shape[1:] != t.shape[1:]:
+                err = ValueError(
+                    f"{describe_entry(it.get('entry_index', index), it.get('subject'))}: source and target "
+                    f"spatial shapes disagree after the transforms: {tuple(s.shape[1:])} vs {tuple(t.shape[1:])}."
+                )
+                err._monai_igg_entry_error = True
+                raise err
+        return item
+
+    def _reraise(self, e: BaseException):
+        inner = _unwrap(e)
+        if inner is not None and inner is not e:
+            raise inner from None
+        raise e
+
+
+class LongitudinalDataset(_LongitudinalMixin, CacheDataset):
+    """In-memory cached dataset of longitudinal pairs (``monai.data.CacheDataset``).
+
+    Args:
+        data: a datalist JSON path (validated with :func:`load_longitudinal_datalist`) or a list of entries.
+        data_list_key: list to read from a JSON datalist.
+        transform: further (MONAI dict) transforms applied after loading; deterministic ones are cached.
+        task: ``"brain"`` / ``"plant"``; None: the datalist's ``task`` (or ``"brain"``).
+        diagnosis_labels: vocabulary; None: the datalist's (or CN, MCI, AD).
+        check_files: check at construction that every referenced file exists.
+        cache_rate: fraction of items to cache (0 disables caching).
+        num_workers: cache-filling threads.
+        nan_policy, nan_value, load_ground_truth, text_template, diagnosis_text, age_center, age_scale,
+            hours_scale, dtype: see :class:`LoadLongitudinald`.
+        kwargs: further ``CacheDataset`` arguments (e.g. ``runtime_cache``, ``progress``).
+
+    Raises:
+        FileNotFoundError, ValueError, DataLoadError: invalid datalist or unloadable entry; messages name
+            the file and the entry.
+    """
+
+    def __init__(
+        self,
+        data: Union[PathLike, Sequence[Mapping[str, Any]]],
+        data_list_key: str = "training",
+        transform: Optional[Union[Callable, Sequence[Callable]]] = None,
+        task: Optional[str] = None,
+        diagnosis_labels: Optional[Sequence[str]] = None,
+        check_files: bool = True,
+        cache_rate: float = 1.0,
+        num_workers: Optional[int] = 0,
+        nan_policy: str = "error",
+        nan_value: float = 0.0,
+        load_ground_truth: bool = True,
+        text_template: Optional[str] = None,
+        diagnosis_text: Optional[Mapping[str, str]] = None,
+        age_center: float = 70.0,
+        age_scale: float = 10.0,
+        hours_scale: float = 24.0,
+        dtype: torch.dtype = torch.float32,
+        **kwargs,
+    ) -> None:
+        entries, xform = self._prepare(
+            data,
+            data_list_key,
+            task,
+            diagnosis_labels,
+            check_files,
+            transform,
+            dict(
+                nan_policy=nan_policy,
+                nan_value=nan_value,
+                load_ground_truth=load_ground_truth,
+                text_template=text_template,
+                diagnosis_text=diagnosis_text,
+                age_center=age_center,
+                age_scale=age_scale,
+                hours_scale=hours_scale,
+                dtype=dtype,
+            ),
+        )
+        kwargs.setdefault("progress", False)
+        try:
+            super().__init__(entries, xform, cache_rate=cache_rate, num_workers=num_workers, **kwargs)
+        except Exception as e:  # noqa: BLE001
+            self._reraise(e)
+
+    def _load_cache_item(self, idx: int):
+        try:
+            return super()._load_cache_item(idx)
+        except Exception as e:  # noqa: BLE001
+            self._reraise(e)
+
+    def _transform(self, index: int):
+        try:
+            item = super()._transform(index)
+        except Exception as e:  # noqa: BLE001
+            self._reraise(e)
+        return self._check_item(item, index)
+
+
+class PersistentLongitudinalDataset(_LongitudinalMixin, PersistentDataset):
+    """Disk-cached dataset of longitudinal pairs (``monai.data.PersistentDataset``, cache in ``cache_dir``).
+
+    Same arguments as :class:`LongitudinalDataset` except ``cache_rate`` / ``num_workers``; ``cache_dir``
+    is the folder of the cached, pre-loaded items (None disables the disk cache).
+    """
+
+    def __init__(
+        self,
+        data: Union[PathLike, Sequence[Mapping[str, Any]]],
+        cache_dir: Optional[PathLike],
+        data_list_key: str = "training",
+        transform: Optional[Union[Callable, Sequence[Callable]]] = None,
+        task: Optional[str] = None,
+        diagnosis_labels: Optional[Sequence[str]] = None,
+        check_files: bool = True,
+        nan_policy: str = "error",
+        nan_value: float = 0.0,
+        load_ground_truth: bool = True,
+        text_template: Optional[str] = None,
+        diagnosis_text: Optional[Mapping[str, str]] = None,
+        age_center: float = 70.0,
+        age_scale: float = 10.0,
+        hours_scale: float = 24.0,
+        dtype: torch.dtype = torch.float32,
+        **kwargs,
+    ) -> None:
+        entries, xform = self._prepare(
+            data,
+            data_list_key,
+            task,
+            diagnosis_labels,
+            check_files,
+            transform,
+            dict(
+                nan_policy=nan_policy,
+                nan_value=nan_value,
+                load_ground_truth=load_ground_truth,
+                text_template=text_template,
+                diagnosis_text=diagnosis_text,
+                age_center=age_center,
+                age_scale=age_scale,
+                hours_scale=hours_scale,
+                dtype=dtype,
+            ),
+        )
+        super().__init__(entries, xform, cache_dir=cache_dir, **kwargs)
+
+    def _transform(self, index: int):
+        try:
+            item = super()._transform(index)
+        except Exception as e:  # noqa: BLE001
+            self._reraise(e)
+        return self._check_item(item, index)

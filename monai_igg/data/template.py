@@ -1,0 +1,149 @@
+"""The embedded MNI ICBM152 2009a template (T1, brain mask, lateral ventricles, GM / WM / CSF maps).
+
+The files in ``monai_igg/data/assets`` were derived once from the template shipped in the nilearn
+wheel by ``tools/make_assets.py`` (provenance, parameters and checksums in ``assets/provenance.json``
+and ``assets/README.md``); the MNI copyright notice in ``assets/LICENSE_MNI.txt`` travels with them.
+
+- 3D: a 208 mm cube at 2 mm (104^3 voxels) centred on the brain, MNI RAS world coordinates.
+- 2D: the axial 1 mm slice through the frontal horns and bodies of the lateral ventricles
+  (z = +21 mm), a 192 mm square (192^2 pixels).
+
+:func:`load_template` resizes these to any requested size (e.g. 64^2, 128^2, 32^3, 64^3) with
+area averaging when shrinking (anti-aliased, exact partial-volume fractions) and (bi/tri)linear
+interpolation when enlarging; the affine of every returned :class:`~monai.data.MetaTensor` is updated
+to the new voxel grid.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import Dict, Optional, Sequence, Union
+
+import nibabel as nib
+import numpy as np
+import torch
+from monai.data import MetaTensor
+
+__all__ = ["ASSETS_DIR", "TEMPLATE_KEYS", "template_file", "template_license", "load_template", "resize_to"]
+
+ASSETS_DIR = Path(__file__).resolve().parent / "assets"
+TEMPLATE_KEYS = ("image", "mask", "ventricles", "gm", "wm", "csf")
+_FILE_KEYS = {"image": "t1", "mask": "mask", "ventricles": "ventricles", "gm": "gm", "wm": "wm", "csf": "csf"}
+
+
+def template_file(key: str, spatial_dims: int) -> Path:
+    """Path of one shipped template file.
+
+    Args:
+        key: one of :data:`TEMPLATE_KEYS`.
+        spatial_dims: 2 (axial slice) or 3 (volume).
+
+    Raises:
+        ValueError: unknown ``key`` or ``spatial_dims``.
+        FileNotFoundError: the package was installed without its data files.
+    """
+    if key not in _FILE_KEYS:
+        raise ValueError(f"`key` must be one of {TEMPLATE_KEYS}, got {key!r}.")
+    if spatial_dims not in (2, 3):
+        raise ValueError(f"`spatial_dims` must be 2 or 3, got {spatial_dims!r}.")
+    name = f"mni_{_FILE_KEYS[key]}_2d_axial_1mm.nii.gz" if spatial_dims == 2 else f"mni_{_FILE_KEYS[key]}_3d_2mm.nii.gz"
+    path = ASSETS_DIR / name
+    if not path.is_file():
+        raise FileNotFoundError(f"template asset '{path}' is missing; reinstall monai-igg with its package data.")
+    return path
+
+
+def template_license() -> str:
+    """The MNI copyright notice that must accompany the template and anything derived from it."""
+    return (ASSETS_DIR / "LICENSE_MNI.txt").read_text()
+
+
+@functools.lru_cache(maxsize=16)
+def _read(key: str, spatial_dims: int):
+    img = nib.load(str(template_file(key, spatial_dims)))
+    data = np.asarray(img.dataobj, dtype=np.float32)  # scl_slope maps uint8 to [0, 1]
+    data.setflags(write=False)
+    return data, img.affine.copy()
+
+
+def _normalise_size(size, spatial_dims: int, native: Sequence[int]) -> tuple:
+    if size is None:
+        return tuple(int(s) for s in native)
+    if isinstance(size, (int, np.integer)) and not isinstance(size, bool):
+        size = (int(size),) * spatial_dims
+    size = tuple(size)
+    if len(size) != spatial_dims or not all(isinstance(s, (int, np.integer)) and s >= 4 for s in size):
+        raise ValueError(f"`size` must be an int or {spatial_dims} ints >= 4, got {size!r}.")
+    return tuple(int(s) for s in size)
+
+
+def resize_to(image: MetaTensor, spatial_size: Sequence[int], binary: bool = False) -> MetaTensor:
+    """Resize a channel-first ``MetaTensor`` ``(C, *S)`` to ``spatial_size``, updating its affine.
+
+    Shrinking uses area averaging (anti-aliased; for a mask it gives the covered fraction, thresholded at
+    0.5 when ``binary``); enlarging uses (bi/tri)linear interpolation.
+
+    Args:
+        image: ``(C, *S)`` MetaTensor.
+        spatial_size: target ``S'``, same length as ``S``.
+        binary: threshold the result at 0.5 (for masks).
+
+    Returns:
+        ``(C, *S')`` MetaTensor (same dtype) with the affine of the new grid.
+    """
+    from monai.transforms import Resize
+
+    spatial_size = tuple(int(s) for s in spatial_size)
+    if tuple(image.shape[1:]) == spatial_size:
+        out = image.clone()
+    else:
+        shrink = all(n <= o for n, o in zip(spatial_size, image.shape[1:]))
+        mode = "area" if shrink else ("bilinear" if len(spatial_size) == 2 else "trilinear")
+        out = Resize(spatial_size, mode=mode, **({} if shrink else {"align_corners": False}))(image)
+    if binary:
+        out = (out > 0.5).to(image.dtype)
+    return out
+
+
+def load_template(
+    spatial_dims: int = 2,
+    size: Optional[Union[int, Sequence[int]]] = None,
+    keys: Sequence[str] = ("image", "mask", "ventricles", "gm"),
+    dtype: torch.dtype = torch.float32,
+    device: Optional[Union[str, torch.device]] = None,
+) -> Dict[str, MetaTensor]:
+    """Load the embedded MNI template and its maps, resized to ``size``.
+
+    Args:
+        spatial_dims: 2 for the axial slice through the lateral ventricles, 3 for the volume.
+        size: output spatial size, an int (isotropic) or ``spatial_dims`` ints; None keeps the shipped
+            grid (192^2 at 1 mm, 104^3 at 2 mm). Typical: 64 or 128 in 2D, 32 or 64 in 3D.
+        keys: which maps to return, from :data:`TEMPLATE_KEYS`: ``"image"`` (T1 in [0, 1]), ``"mask"``
+            (binary brain mask), ``"ventricles"`` (lateral-ventricle CSF probability), ``"gm"``, ``"wm"``,
+            ``"csf"`` (tissue probabilities).
+        dtype: floating dtype.
+        device: torch device.
+
+    Returns:
+        dict key -> ``MetaTensor`` of shape ``(1, *size)`` whose ``affine`` maps voxels to MNI mm.
+
+    Raises:
+        ValueError: bad ``spatial_dims``, ``size`` or ``keys``.
+    """
+    if spatial_dims not in (2, 3):
+        raise ValueError(f"`spatial_dims` must be 2 or 3, got {spatial_dims!r}.")
+    keys = tuple(keys)
+    bad = [k for k in keys if k not in TEMPLATE_KEYS]
+    if bad or not keys:
+        raise ValueError(f"`keys` must be a non-empty subset of {TEMPLATE_KEYS}, got {keys!r}.")
+    out = {}
+    for key in keys:
+        data, affine = _read(key, spatial_dims)
+        target = _normalise_size(size, spatial_dims, data.shape)
+        img = MetaTensor(torch.from_numpy(data.copy())[None].to(dtype), affine=torch.as_tensor(affine))
+        img = resize_to(img, target, binary=(key == "mask"))
+        if key != "mask":
+            img = img.clamp(0.0, 1.0)
+        out[key] = img.to(device) if device is not None else img
+    return out

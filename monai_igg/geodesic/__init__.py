@@ -1,0 +1,31 @@
+"""The geodesic core of monai-igg: Fourier metric, EPDiff shooting, flows, warping, Jacobians, LDDMM.
+
+Pure PyTorch (no learning); 2D and 3D; batched, differentiable, device and dtype agnostic.
+One boundary model throughout: the periodic torus with unit voxel spacing.
+"""
+
+from .differential import divergence, jacobian_determinant, jacobian_matrix, spatial_gradient
+from .epdiff import SHOOTING_METHODS, coadjoint, epdiff_rhs, shoot
+from .flow import integrate
+from .interpolation import compose, sample_periodic, warp
+from .lddmm import RegistrationResult, register, registration_energy
+from .metric import FluidMetric
+
+__all__ = [
+    "FluidMetric",
+    "shoot",
+    "epdiff_rhs",
+    "coadjoint",
+    "SHOOTING_METHODS",
+    "integrate",
+    "warp",
+    "compose",
+    "sample_periodic",
+    "jacobian_determinant",
+    "jacobian_matrix",
+    "spatial_gradient",
+    "divergence",
+    "register",
+    "RegistrationResult",
+    "registration_energy",
+]

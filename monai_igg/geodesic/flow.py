@@ -1,0 +1,59 @@
+"""Integration of a time-dependent velocity field into the flow ``d phi_t / dt = v_t o phi_t``.
+
+Both the forward map ``phi_t`` and its inverse ``phi_t^-1`` are advanced with second-order
+(Heun / trapezoidal) steps on the velocities sampled at ``t_k = k / T``, so the composition
+error ``phi_t^-1 o phi_t - id`` stays a small fraction of a voxel for smooth fields.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ._checks import check_geodesic
+from .interpolation import _identity_grid, sample_periodic
+
+__all__ = ["integrate"]
+
+
+def integrate(velocities: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Integrate velocities ``v_{t_k}`` into the displacements of ``phi_{t_k}`` and ``phi_{t_k}^-1``.
+
+    Forward trajectories use Heun's rule ``y' = y + dt/2 (v_k(y) + v_{k+1}(y + dt v_k(y)))``; the
+    inverse follows the backward characteristic through ``x`` with the mirrored rule and composes
+    with the previous inverse: ``phi_{k+1}^-1 = phi_k^-1 o (backward step)``.
+
+    Args:
+        velocities: ``(B, T+1, D, *S)`` at ``t_k = k / T``, voxel units.
+
+    Returns:
+        ``(phi, phi_inv)``: displacement fields ``(B, T+1, D, *S)`` of ``phi_t`` and ``phi_t^-1``;
+        index 0 is zero (``phi_0 = id``).
+
+    Raises:
+        ValueError: wrong rank / component count, fewer than 2 time points, non-finite values.
+    """
+    check_geodesic(velocities, "velocities")
+    num_steps = velocities.shape[1] - 1
+    dt = 1.0 / num_steps
+    v0 = velocities[:, 0]
+    grid = _identity_grid(tuple(v0.shape[2:]), v0.device, v0.dtype).unsqueeze(0)
+    u = torch.zeros_like(v0)
+    u_inv = torch.zeros_like(v0)
+    phis, phis_inv = [u], [u_inv]
+    for k in range(num_steps):
+        v_a, v_b = velocities[:, k], velocities[:, k + 1]
+        # forward: positions of the particles that started on the grid
+        y = grid + u
+        # At k = 0 the particles sit exactly on grid nodes, where linear interpolation has a kink
+        # (one-sided derivative); the sample there is v_a itself, so skip the interpolation.
+        k1 = v_a if k == 0 else sample_periodic(v_a, y)
+        k2 = sample_periodic(v_b, y + dt * k1)
+        u = u + 0.5 * dt * (k1 + k2)
+        # inverse: where the particle at x at time t_{k+1} was at time t_k
+        b1 = v_b
+        b2 = sample_periodic(v_a, grid - dt * b1)
+        back = -0.5 * dt * (b1 + b2)
+        u_inv = back + sample_periodic(u_inv, grid + back)
+        phis.append(u)
+        phis_inv.append(u_inv)
+    return torch.stack(phis, dim=1), torch.stack(phis_inv, dim=1)

@@ -1,0 +1,86 @@
+"""`python -m monai_igg register`: real NIfTI in, NIfTI + PNG + JSON out, clear errors."""
+
+import json
+import subprocess
+import sys
+
+import nibabel as nib
+import numpy as np
+import pytest
+import torch
+
+from monai_igg.__main__ import main
+from monai_igg.geodesic import FluidMetric, integrate, shoot, warp
+
+
+def _pair(shape, seed=0):
+    metric = FluidMetric()
+    g = torch.Generator().manual_seed(seed)
+    x = metric.apply(torch.randn(1, 1, *shape, generator=g, dtype=torch.float64), -0.5)
+    src = 100 * (x - x.min()) / (x.max() - x.min())  # raw scanner-like intensities
+    v = metric.random_velocity(1, shape, 1.5, generator=g, dtype=torch.float64)
+    tgt = warp(src, integrate(shoot(v, metric, num_steps=5))[1][:, -1])
+    return src[0, 0].numpy(), tgt[0, 0].numpy()
+
+
+def test_register_3d_nifti_keeps_affine(tmp_path):
+    src, tgt = _pair((12, 14, 10))
+    affine = np.array([[0.0, -1.2, 0.0, 10.0], [0.9, 0.0, 0.0, -5.0], [0.0, 0.0, 2.0, 3.0], [0, 0, 0, 1.0]])
+    nib.save(nib.Nifti1Image(src.astype(np.float32), affine), tmp_path / "s.nii.gz")
+    nib.save(nib.Nifti1Image(tgt.astype(np.float32), affine), tmp_path / "t.nii.gz")
+    out = tmp_path / "out"
+    rc = main([
+        "register", str(tmp_path / "s.nii.gz"), str(tmp_path / "t.nii.gz"), "--out", str(out),
+        "--num-steps", "5", "--max-iter", "60", "--sigma", "0.005", "--quiet",
+    ])
+    assert rc == 0
+    for name in ("v0.nii.gz", "warped.nii.gz", "detjac.nii.gz"):
+        img = nib.load(out / name)
+        assert np.allclose(img.affine, affine)
+    assert nib.load(out / "v0.nii.gz").shape == (12, 14, 10, 3)
+    assert nib.load(out / "detjac.nii.gz").shape == (12, 14, 10)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["image_error_after"] < 0.2 * summary["image_error_before"]
+    assert summary["detjac_min"] > 0 and summary["folding_fraction"] == 0.0
+    warped = nib.load(out / "warped.nii.gz").get_fdata()
+    # intensities are returned in the input's units, not the internal [0, 1] scale
+    assert np.abs(warped - tgt).mean() < 0.5 * np.abs(src - tgt).mean()
+    assert (out / "overview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_register_demo_subprocess(tmp_path):
+    out = tmp_path / "demo"
+    proc = subprocess.run(
+        [sys.executable, "-m", "monai_igg", "register", "--demo", "--demo-size", "32", "--max-iter", "80",
+         "--out", str(out), "--quiet"],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["image_error_ratio"] < 0.1
+    assert summary["v0_relative_error_vs_ground_truth"] < 0.5
+    assert nib.load(out / "v0.nii.gz").shape == (32, 32, 1, 2)
+    assert (out / "source.nii.gz").exists() and (out / "target.nii.gz").exists()
+
+
+@pytest.mark.parametrize("case", ["missing", "shape", "nan", "corrupt"])
+def test_register_bad_input(tmp_path, case, capsys):
+    src, tgt = _pair((8, 8))
+    eye = np.eye(4)
+    nib.save(nib.Nifti1Image(src.astype(np.float32), eye), tmp_path / "s.nii.gz")
+    if case == "shape":
+        nib.save(nib.Nifti1Image(np.zeros((8, 9), np.float32), eye), tmp_path / "t.nii.gz")
+    elif case == "nan":
+        bad = tgt.astype(np.float32)
+        bad[2, 3] = np.nan
+        nib.save(nib.Nifti1Image(bad, eye), tmp_path / "t.nii.gz")
+    elif case == "corrupt":
+        data = (tmp_path / "s.nii.gz").read_bytes()
+        (tmp_path / "t.nii.gz").write_bytes(data[: len(data) // 2])
+    rc = main(["register", str(tmp_path / "s.nii.gz"), str(tmp_path / "t.nii.gz"), "--out", str(tmp_path / "o")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "t.nii.gz" in err
+    expected = {"missing": "not found", "shape": "(8, 9)", "nan": "NaN", "corrupt": "could not be read"}[case]
+    assert expected in err
+    assert not (tmp_path / "o" / "v0.nii.gz").exists()

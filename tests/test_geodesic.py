@@ -1,0 +1,222 @@
+"""Properties of the geodesic core that would break if the mathematics were wrong."""
+
+import math
+
+import pytest
+import torch
+
+from monai_igg.geodesic import (
+    FluidMetric,
+    compose,
+    integrate,
+    jacobian_determinant,
+    register,
+    shoot,
+    spatial_gradient,
+    warp,
+)
+
+METRIC = FluidMetric(alpha=3.0, gamma=1.0, power=3)
+SHAPES = [(64, 64), (32, 32, 32)]
+
+
+def smooth_field(shape, max_disp=3.0, seed=0, dtype=torch.float64, batch=1):
+    g = torch.Generator().manual_seed(seed)
+    return METRIC.random_velocity(batch, shape, max_displacement=max_disp, smoothness=2.0, generator=g, dtype=dtype)
+
+
+def texture(shape, seed=0, roughness=0.5, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    x = METRIC.apply(torch.randn(1, 1, *shape, generator=g, dtype=dtype), -roughness)
+    return (x - x.min()) / (x.max() - x.min())
+
+
+def rel(a, b):
+    return float((a - b).norm() / b.norm())
+
+
+@pytest.mark.parametrize("shape", [(20, 17), (8, 9, 10)])
+def test_velocity_inverts_momentum(shape):
+    v = torch.randn(2, len(shape), *shape, dtype=torch.float64)
+    assert torch.allclose(METRIC.velocity(METRIC.momentum(v)), v, atol=1e-10, rtol=0)
+    assert torch.allclose(METRIC.momentum(METRIC.velocity(v)), v, atol=1e-10 * METRIC.momentum(v).abs().max(), rtol=0)
+
+
+@pytest.mark.parametrize("shape", [(16, 15), (6, 7, 8)])
+def test_energy_is_inner_product_and_positive(shape):
+    v = torch.randn(3, len(shape), *shape, dtype=torch.float64)
+    direct = (METRIC.momentum(v) * v).flatten(1).sum(1)
+    assert torch.allclose(METRIC.energy(v), direct, rtol=1e-10)
+    assert torch.allclose(METRIC.inner(v, v), direct, rtol=1e-10)
+    assert bool((METRIC.energy(v) > 0).all())
+    # constant fields: L acts as gamma^power on the zero frequency
+    c = torch.ones(1, len(shape), *shape, dtype=torch.float64)
+    assert torch.allclose(METRIC.momentum(c), c * METRIC.gamma**METRIC.power)
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_energy_conserved_along_rk4_geodesic(shape):
+    v0 = smooth_field(shape, 3.0)
+    vs = shoot(v0, METRIC, num_steps=10, method="rk4")
+    assert vs.shape == (1, 11, len(shape), *shape)
+    assert torch.equal(vs[:, 0], v0)
+    e = torch.stack([METRIC.energy(vs[:, k]) for k in range(11)])
+    drift = float((e - e[0]).abs().max() / e[0])
+    assert drift <= 0.01
+    # the geodesic really moves (a no-op shooter would conserve energy trivially)
+    assert rel(vs[:, -1], v0) > 0.05
+
+
+@pytest.mark.parametrize("shape", [(48, 48), (20, 20, 20)])
+def test_methods_converge_to_each_other(shape):
+    v0 = smooth_field(shape, 3.0)
+    rk4 = shoot(v0, METRIC, num_steps=10, method="rk4")
+    lag = shoot(v0, METRIC, num_steps=10, method="lagrangian")
+    assert rel(lag[:, -1], rk4[:, -1]) < 0.03
+    ref = shoot(v0, METRIC, num_steps=40, method="rk4")[:, -1]
+    e10 = rel(shoot(v0, METRIC, num_steps=10, method="euler")[:, -1], ref)
+    e20 = rel(shoot(v0, METRIC, num_steps=20, method="euler")[:, -1], ref)
+    # first order: halving dt halves the error (ratio 2, tolerance for higher-order terms)
+    assert 1.6 < e10 / e20 < 2.5
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_inverse_map_and_positive_jacobian(shape):
+    vs = shoot(smooth_field(shape, 3.0), METRIC, num_steps=10)
+    phi, phi_inv = integrate(vs)
+    assert phi.shape == vs.shape and phi_inv.shape == vs.shape
+    assert float(phi[:, 0].abs().max()) == 0.0 and float(phi_inv[:, 0].abs().max()) == 0.0
+    for k in (5, 10):
+        residual = compose(phi_inv[:, k], phi[:, k]).norm(dim=1)
+        assert float(residual.max()) <= 0.15
+        residual = compose(phi[:, k], phi_inv[:, k]).norm(dim=1)
+        assert float(residual.max()) <= 0.15
+        assert float(jacobian_determinant(phi[:, k]).min()) > 0
+        assert float(jacobian_determinant(phi_inv[:, k]).min()) > 0
+    # a constant velocity c integrates to the translation t*c
+    c = torch.zeros_like(vs)
+    c[:, :, 0] = 1.25
+    phi_c, phi_inv_c = integrate(c)
+    t = torch.linspace(0, 1, vs.shape[1], dtype=vs.dtype)
+    assert torch.allclose(phi_c[0, :, 0].flatten(1).mean(1), 1.25 * t)
+    assert torch.allclose(phi_inv_c, -phi_c, atol=1e-12)
+
+
+@pytest.mark.parametrize("dims", [2, 3])
+def test_jacobian_determinant_matches_closed_form(dims):
+    n = 64 if dims == 2 else 32
+    shape = (n,) * dims
+    x = torch.arange(n, dtype=torch.float64) * 2 * math.pi / n
+    a = 2.0
+    ddf = torch.zeros(1, dims, *shape, dtype=torch.float64)
+    view = [1] * dims
+    view[0] = -1
+    # u_0 = a sin(2 pi x_0 / n): det = 1 + a (2 pi / n) cos(2 pi x_0 / n) in the continuum;
+    # the central difference replaces 2 pi / n by sin(2 pi / n).
+    ddf[0, 0] = (a * torch.sin(x)).reshape(view).expand(shape)
+    expected = (1 + a * math.sin(2 * math.pi / n) * torch.cos(x)).reshape(view).expand(shape)
+    assert torch.allclose(jacobian_determinant(ddf)[0, 0], expected, atol=1e-12)
+    continuum = (1 + a * (2 * math.pi / n) * torch.cos(x)).reshape(view).expand(shape)
+    assert torch.allclose(jacobian_determinant(ddf)[0, 0], continuum, atol=5e-3)
+    # separable displacement: the Jacobian is diagonal and its determinant the product of the factors
+    ddf2 = torch.zeros_like(ddf)
+    for d in range(dims):
+        v = [1] * dims
+        v[d] = -1
+        ddf2[0, d] = (a * torch.sin(x)).reshape(v).expand(shape)
+    prod = torch.ones(shape, dtype=torch.float64)
+    for d in range(dims):
+        v = [1] * dims
+        v[d] = -1
+        prod = prod * (1 + a * math.sin(2 * math.pi / n) * torch.cos(x)).reshape(v)
+    assert torch.allclose(jacobian_determinant(ddf2)[0, 0], prod, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", [(12, 10), (6, 8, 5)])
+def test_warp_identity_and_integer_translation(shape):
+    img = torch.randn(2, 3, *shape, dtype=torch.float64)
+    zero = torch.zeros(2, len(shape), *shape, dtype=torch.float64)
+    assert torch.allclose(warp(img, zero), img, atol=1e-12)
+    for axis in range(len(shape)):
+        for k in (1, -2, 3):
+            ddf = zero.clone()
+            ddf[:, axis] = float(k)
+            # image(x + k e_axis) is a roll by -k
+            assert torch.allclose(warp(img, ddf), torch.roll(img, shifts=-k, dims=2 + axis), atol=1e-10)
+            assert torch.equal(warp(img, ddf, mode="nearest"), torch.roll(img, shifts=-k, dims=2 + axis))
+
+
+def test_spatial_gradient_is_periodic_central_difference():
+    n = 32
+    x = torch.arange(n, dtype=torch.float64) * 2 * math.pi / n
+    f = torch.sin(x).reshape(1, 1, n, 1).expand(1, 1, n, 5)
+    g = spatial_gradient(f)
+    assert g.shape == (1, 1, 2, n, 5)
+    assert torch.allclose(g[0, 0, 0], (math.sin(2 * math.pi / n) * torch.cos(x)).reshape(n, 1).expand(n, 5))
+    assert float(g[0, 0, 1].abs().max()) < 1e-12
+
+
+def test_gradcheck_through_shoot_integrate_warp():
+    # linear interpolation has kinks at grid nodes; a random smooth case avoids landing on one
+    shape = (8, 8)
+    g = torch.Generator().manual_seed(4)
+    v0 = (0.3 * METRIC.apply(torch.randn(1, 2, *shape, generator=g, dtype=torch.float64), -0.3)).requires_grad_(True)
+    img = torch.randn(1, 1, *shape, generator=g, dtype=torch.float64).requires_grad_(True)
+
+    def fn(v0, img):
+        for method in ("rk4", "lagrangian"):
+            vs = shoot(v0, METRIC, num_steps=2, method=method)
+            phi, phi_inv = integrate(vs)
+            out = warp(img, phi_inv[:, -1])
+        return out, phi
+
+    assert torch.autograd.gradcheck(fn, (v0, img), eps=1e-6, atol=1e-5)
+
+
+@pytest.mark.parametrize("shape, max_iter", [((32, 32), 80), ((16, 16, 16), 100)])
+def test_register_recovers_known_geodesic(shape, max_iter):
+    src = texture(shape, seed=1, roughness=0.5)
+    v_true = smooth_field(shape, 1.5, seed=2)
+    steps = 10 if len(shape) == 2 else 5
+    target = warp(src, integrate(shoot(v_true, METRIC, num_steps=steps))[1][:, -1])
+    res = register(src, target, METRIC, num_steps=steps, sigma=0.002, max_iter=max_iter)
+    before = float((src - target).square().sum())
+    assert float(res.image_error.sum()) <= 0.05 * before
+    assert rel(res.v0, v_true) <= 0.15
+    assert res.velocities.shape == (1, steps + 1, len(shape), *shape)
+    assert torch.allclose(res.warped, warp(src, res.phi_inv[:, -1]))
+    assert float(res.detjac.min()) > 0
+    assert res.loss_history[-1] < res.loss_history[0]
+
+
+def test_float32_and_batch_independence():
+    v = smooth_field((24, 24), 2.0, batch=3, dtype=torch.float32)
+    vs = shoot(v, METRIC, num_steps=4)
+    assert vs.dtype == torch.float32
+    single = shoot(v[1:2], METRIC, num_steps=4)
+    assert torch.allclose(vs[1:2], single, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda: shoot(torch.zeros(1, 3, 8, 8), METRIC), "channels"),
+        (lambda: shoot(torch.zeros(1, 2, 8), METRIC), "shape"),
+        (lambda: shoot(torch.full((1, 2, 8, 8), float("nan")), METRIC), "non-finite"),
+        (lambda: shoot(torch.zeros(1, 2, 8, 8), METRIC, num_steps=0), "num_steps"),
+        (lambda: shoot(torch.zeros(1, 2, 8, 8), METRIC, method="heun"), "method"),
+        (lambda: FluidMetric(alpha=0.0), "alpha"),
+        (lambda: FluidMetric(gamma=-1.0), "gamma"),
+        (lambda: FluidMetric(power=float("inf")), "power"),
+        (lambda: integrate(torch.zeros(1, 3, 2, 8, 8)[:, :1]), "time points"),
+        (lambda: integrate(torch.zeros(1, 3, 3, 8, 8)), "components"),
+        (lambda: warp(torch.zeros(1, 1, 8, 8), torch.zeros(1, 2, 8, 9)), "spatial shape"),
+        (lambda: warp(torch.zeros(1, 1, 8, 8), torch.zeros(1, 2, 8, 8), mode="cubic"), "mode"),
+        (lambda: jacobian_determinant(torch.zeros(1, 2, 4, 4, 4)), "channels"),
+        (lambda: register(torch.zeros(1, 1, 8, 8), torch.zeros(1, 1, 8, 6), METRIC), "spatial shape"),
+        (lambda: register(torch.zeros(1, 1, 8, 8), torch.zeros(1, 1, 8, 8), METRIC, sigma=0), "sigma"),
+    ],
+)
+def test_bad_input_raises_value_error(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
