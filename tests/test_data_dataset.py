@@ -61,12 +61,14 @@ def test_items_covariates_text_and_ground_truth(tmp_path):
     assert it["source"].shape == (1, 12, 10) and it["target"].shape == (1, 12, 10)
     assert np.allclose(it["source"].affine.numpy(), AFFINE)  # the affine travels with the image
     assert torch.equal(it["covariates"], torch.tensor([2.0, -0.5, 0.0, 0.0, 1.0, 0.0]))
-    assert it["text"] == "65-year-old female, mild cognitive impairment; follow-up after 2.0 years."
+    assert it["text"] == "65-year-old female, mild cognitive impairment; follow-up after 2.0 years"
     assert ds[2]["text"] == "custom instruction"
     assert it["velocity"].shape == (4, 2, 12, 10)
     assert torch.allclose(it["velocity"], load_field(entries[1]["velocity"]))
     # custom wording from arguments, not code
-    ds2 = LongitudinalDataset(path, text_template="{diagnosis} +{interval_years:.0f}y", cache_rate=0.0)
+    ds2 = LongitudinalDataset(
+        path, text_templates={"progression": "{diagnosis} +{interval_years:.0f}y"}, cache_rate=0.0
+    )
     assert ds2[0]["text"] == "CN +1y"
 
 
@@ -75,7 +77,7 @@ def test_encoders_reject_unknown_values():
     with pytest.raises(ValueError, match=r"allowed labels are \['CN', 'MCI', 'AD'\]"):
         encode_covariates(e)
     with pytest.raises(ValueError, match="field"):
-        build_text({"age": 1}, template="{nope}")
+        build_text({"age": 1}, templates={"description": "{nope}"})
 
 
 def test_missing_file_is_named_with_entry(tmp_path):

@@ -26,7 +26,7 @@ def test_default_templates_come_from_the_packaged_json():
     assert load_instruction_templates()["brain"] == on_disk["brain"]
     expected = "72-year-old female, mild cognitive impairment; follow-up after 3.1 years"
     assert BuildInstruction("brain")(BRAIN) == expected
-    assert BuildInstruction("plant")({"hours": 36}) == "Komatsuna plant, top view; growth over 36 hours"
+    assert BuildInstruction("plant")({"interval_hours": 36}) == "Komatsuna plant, top view; growth over 36 hours"
 
 
 def test_custom_template_dict_sets_the_wording():

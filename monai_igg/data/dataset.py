@@ -37,13 +37,12 @@ import torch
 from monai.data import CacheDataset, MetaTensor, PersistentDataset
 from monai.transforms import Compose, MapTransform
 
+from ..transforms.text import BuildInstruction
 from .datalist import DEFAULT_DIAGNOSES, load_longitudinal_datalist, validate_entry
 from .io import NAN_POLICIES, DataLoadError, describe_entry, load_field, load_image
 from .komatsuna import decode_label_png
 
 __all__ = [
-    "DEFAULT_TEXT_TEMPLATES",
-    "DEFAULT_DIAGNOSIS_TEXT",
     "covariate_names",
     "encode_covariates",
     "build_text",
@@ -53,12 +52,6 @@ __all__ = [
 ]
 
 PathLike = Union[str, os.PathLike]
-DEFAULT_TEXT_TEMPLATES = {
-    "brain": "{age:.0f}-year-old {sex_text}, {diagnosis_text}; follow-up after {interval_years:.1f} years.",
-    "plant": "Komatsuna plant {subject}; growth over {interval_hours:.0f} hours.",
-}
-DEFAULT_DIAGNOSIS_TEXT = {"CN": "cognitively normal", "MCI": "mild cognitive impairment", "AD": "Alzheimer's disease"}
-_SEX_TEXT = {"M": "male", "F": "female"}
 
 
 def covariate_names(task: str = "brain", diagnosis_labels: Sequence[str] = DEFAULT_DIAGNOSES) -> List[str]:
@@ -112,33 +105,25 @@ def encode_covariates(
     return torch.tensor(vec, dtype=torch.float32)
 
 
-def build_text(
-    entry: Mapping[str, Any],
-    task: str = "brain",
-    template: Optional[str] = None,
-    diagnosis_text: Optional[Mapping[str, str]] = None,
-) -> str:
-    """The instruction of an entry: its ``text`` if given, else ``template`` filled from its metadata.
+def build_text(entry: Mapping[str, Any], task: str = "brain", templates: Any = None) -> str:
+    """The instruction of an entry: its ``text`` if given, else built from its metadata.
 
-    Template fields: every entry key, plus ``sex_text`` (male / female) and ``diagnosis_text``.
+    The wording comes from :class:`monai_igg.transforms.BuildInstruction` (the packaged
+    ``instruction_templates.json`` or ``templates``), so datasets and preprocessing pipelines
+    phrase instructions identically.
+
+    Args:
+        entry: datalist entry (``age``, ``sex``, ``diagnosis``, ``interval_years`` for brain;
+            ``interval_hours`` for plants; any field a custom template names).
+        task: template kind, ``"brain"`` or ``"plant"`` (or a kind of ``templates``).
+        templates: see :func:`monai_igg.transforms.load_instruction_templates`.
 
     Raises:
-        ValueError: the template names a field the entry lacks.
+        ValueError: the template names a field the entry lacks, or an unknown label.
     """
     if entry.get("text"):
         return str(entry["text"])
-    template = template or DEFAULT_TEXT_TEMPLATES[task]
-    fields = dict(entry)
-    if "sex" in entry:
-        fields["sex_text"] = _SEX_TEXT.get(entry["sex"], str(entry["sex"]))
-    if "diagnosis" in entry:
-        table = dict(DEFAULT_DIAGNOSIS_TEXT)
-        table.update(diagnosis_text or {})
-        fields["diagnosis_text"] = table.get(entry["diagnosis"], str(entry["diagnosis"]))
-    try:
-        return template.format(**fields)
-    except KeyError as e:
-        raise ValueError(f"text template {template!r} uses field {e} that the entry does not have.") from None
+    return BuildInstruction(task, templates)(entry)
 
 
 def _unwrap(err: BaseException) -> Optional[BaseException]:
@@ -161,8 +146,8 @@ class LoadLongitudinald(MapTransform):
         nan_policy: ``"error"`` or ``"replace"`` (see :func:`monai_igg.data.io.load_image`).
         nan_value: replacement for non-finite voxels with ``nan_policy="replace"``.
         load_ground_truth: also load ``velocity`` / ``v0`` / ``detjac`` / label files when present.
-        text_template: template for :func:`build_text` (None: :data:`DEFAULT_TEXT_TEMPLATES`).
-        diagnosis_text: wording per diagnosis label for the text.
+        text_templates: instruction wording for :func:`build_text` (None: the packaged
+            ``instruction_templates.json``; see :func:`monai_igg.transforms.load_instruction_templates`).
         age_center, age_scale, hours_scale: covariate normalisation (:func:`encode_covariates`).
         dtype: floating dtype of images and fields.
     """
@@ -175,8 +160,7 @@ class LoadLongitudinald(MapTransform):
         nan_policy: str = "error",
         nan_value: float = 0.0,
         load_ground_truth: bool = True,
-        text_template: Optional[str] = None,
-        diagnosis_text: Optional[Mapping[str, str]] = None,
+        text_templates: Any = None,
         age_center: float = 70.0,
         age_scale: float = 10.0,
         hours_scale: float = 24.0,
@@ -192,8 +176,8 @@ class LoadLongitudinald(MapTransform):
         self.nan_policy = nan_policy
         self.nan_value = nan_value
         self.load_ground_truth = load_ground_truth
-        self.text_template = text_template
-        self.diagnosis_text = diagnosis_text
+        # built once: parsing the templates per item would sit on the data-loading hot path
+        self.instruction = BuildInstruction(task, text_templates)
         self.age_center, self.age_scale, self.hours_scale = age_center, age_scale, hours_scale
         self.dtype = dtype
 
@@ -238,7 +222,7 @@ class LoadLongitudinald(MapTransform):
                 d["velocity"] = load_field(d["velocity"], self._where(d, "velocity"), dtype=self.dtype)
             if isinstance(d.get("v0"), str):
                 d["v0"] = load_field(d["v0"], self._where(d, "v0"), squeeze_time=True, dtype=self.dtype)
-        d["text"] = build_text(d, self.task, self.text_template, self.diagnosis_text)
+        d["text"] = str(d["text"]) if d.get("text") else self.instruction(d)
         d["covariates"] = encode_covariates(
             d, self.task, self.diagnosis_labels, self.age_center, self.age_scale, self.hours_scale
         )
@@ -318,7 +302,7 @@ class LongitudinalDataset(_LongitudinalMixin, CacheDataset):
         check_files: check at construction that every referenced file exists.
         cache_rate: fraction of items to cache (0 disables caching).
         num_workers: cache-filling threads.
-        nan_policy, nan_value, load_ground_truth, text_template, diagnosis_text, age_center, age_scale,
+        nan_policy, nan_value, load_ground_truth, text_templates, age_center, age_scale,
             hours_scale, dtype: see :class:`LoadLongitudinald`.
         kwargs: further ``CacheDataset`` arguments (e.g. ``runtime_cache``, ``progress``).
 
@@ -340,8 +324,7 @@ class LongitudinalDataset(_LongitudinalMixin, CacheDataset):
         nan_policy: str = "error",
         nan_value: float = 0.0,
         load_ground_truth: bool = True,
-        text_template: Optional[str] = None,
-        diagnosis_text: Optional[Mapping[str, str]] = None,
+        text_templates: Any = None,
         age_center: float = 70.0,
         age_scale: float = 10.0,
         hours_scale: float = 24.0,
@@ -359,8 +342,7 @@ class LongitudinalDataset(_LongitudinalMixin, CacheDataset):
                 nan_policy=nan_policy,
                 nan_value=nan_value,
                 load_ground_truth=load_ground_truth,
-                text_template=text_template,
-                diagnosis_text=diagnosis_text,
+                text_templates=text_templates,
                 age_center=age_center,
                 age_scale=age_scale,
                 hours_scale=hours_scale,
@@ -406,8 +388,7 @@ class PersistentLongitudinalDataset(_LongitudinalMixin, PersistentDataset):
         nan_policy: str = "error",
         nan_value: float = 0.0,
         load_ground_truth: bool = True,
-        text_template: Optional[str] = None,
-        diagnosis_text: Optional[Mapping[str, str]] = None,
+        text_templates: Any = None,
         age_center: float = 70.0,
         age_scale: float = 10.0,
         hours_scale: float = 24.0,
@@ -425,8 +406,7 @@ class PersistentLongitudinalDataset(_LongitudinalMixin, PersistentDataset):
                 nan_policy=nan_policy,
                 nan_value=nan_value,
                 load_ground_truth=load_ground_truth,
-                text_template=text_template,
-                diagnosis_text=diagnosis_text,
+                text_templates=text_templates,
                 age_center=age_center,
                 age_scale=age_scale,
                 hours_scale=hours_scale,
