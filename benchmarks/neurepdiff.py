@@ -1,0 +1,262 @@
+"""NeurEPDiff (IGG stage 1) benchmark: accuracy on held-out pairs and speed vs numerical shooting.
+
+1. Simulates (or reuses) the embedded 2D brain cohort (``monai_igg.data.simulate_brain_cohort``:
+   MNI-template subjects, follow-ups along known geodesics) and uses its subject-level splits.
+2. Trains the autoencoder with the staged schedule (``--schedule``; encoder/decoder, propagator,
+   joint, propagator by default) on the training split (CPU-feasible sizes by default),
+   validating on the validation split. ``--data synthetic`` replaces the follow-ups by random
+   geodesic deformations of the baseline scans (larger, more nonlinear paths).
+3. On the *test* split prints per time step: the relative L2 error of the learned velocities vs
+   the EPDiff geodesic shot from the decoded v0 (and, for scale, the error of the stationary
+   path v_t = v0), the SSIM of the warped source vs the target along the learned path (and of
+   the unregistered pair and of the numerical path), and the folding fraction.
+4. Times encode + propagate + decode against numerical shooting of the same v0
+   (``monai_igg.geodesic.shoot``, rk4 and euler, same T) at 128^2 batch 32 and 64^3 batch 1, in
+   the same process on the same device, and prints the ratios.
+
+Example::
+
+    python benchmarks/neurepdiff.py --out /tmp/neurepdiff --threads 1   # full CPU run (~5-8 minutes)
+    python benchmarks/neurepdiff.py --timing-only --device cuda       # speed table only
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import torch
+from monai.data import DataLoader
+from monai.metrics import SSIMMetric
+
+from monai_igg.data.datalist import load_longitudinal_datalist
+from monai_igg.data.io import load_image
+from monai_igg.data.simulate import simulate_brain_cohort
+from monai_igg.engines.stage1 import train_autoencoder
+from monai_igg.geodesic import FluidMetric, integrate, shoot, warp
+from monai_igg.metrics.geodesic_error import geodesic_errors
+from monai_igg.metrics.plot import plot_geodesic_errors
+from monai_igg.metrics.topology import folding_fraction
+from monai_igg.networks.autoencoder import NeurEPDiffAutoencoder
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", default="/tmp/monai_igg_neurepdiff_bench", help="output / cache folder")
+    p.add_argument("--size", type=int, default=64, help="2D training image size")
+    p.add_argument("--subjects", type=int, default=60, help="simulated subjects (80/10/10 split)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--data", choices=("cohort", "synthetic"), default="cohort",
+                   help="cohort: the simulated longitudinal pairs; synthetic: the cohort's baseline scans deformed "
+                        "along random geodesics of --synthetic-displacement voxels (stronger EPDiff nonlinearity)")
+    p.add_argument("--synthetic-displacement", type=float, default=4.0)
+    p.add_argument("--downsample", type=int, default=4)
+    p.add_argument("--latent-channels", type=int, default=20)
+    p.add_argument("--fno-modes", type=int, default=8)
+    p.add_argument("--fno-width", type=int, default=20)
+    p.add_argument("--fno-layers", type=int, default=4)
+    p.add_argument("--channels", type=int, nargs="+", default=None, help="encoder/decoder channels per level")
+    p.add_argument("--num-steps", type=int, default=7)
+    # The paper alternates encoder/decoder and propagator training and ends jointly; with a CPU budget of
+    # a few hundred iterations a last short propagator stage re-fits G to the encoder/decoder moved by
+    # the joint stage (otherwise the learned path lags behind them: measured 3.0 % vs 0.9 % error at t = 1).
+    p.add_argument("--schedule", default="autoencoder:25,propagator:30,joint:10,propagator:10",
+                   help="stage:epochs list, e.g. autoencoder:25,propagator:30,joint:20")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--sigma", type=float, default=0.03)
+    p.add_argument("--eta", type=float, default=100.0)
+    p.add_argument("--relative-weight", type=float, default=0.0)
+    p.add_argument("--shooting-method", default="rk4")
+    p.add_argument("--val-interval", type=int, default=10)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: leave)")
+    p.add_argument("--timing-only", action="store_true", help="skip training and accuracy")
+    p.add_argument("--timing-repeats", type=int, default=3)
+    p.add_argument("--no-3d-timing", action="store_true")
+    return p.parse_args(argv)
+
+
+def load_split(datalist: Path, key: str) -> dict:
+    entries = load_longitudinal_datalist(datalist, data_list_key=key)
+    src = torch.stack([load_image(e["source"]).as_tensor() for e in entries])
+    tgt = torch.stack([load_image(e["target"]).as_tensor() for e in entries])
+    return {"source": src, "target": tgt, "entries": entries}
+
+
+def as_items(split: dict) -> list:
+    return [{"source": s, "target": t} for s, t in zip(split["source"], split["target"])]
+
+
+def _sync(device):
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+def timeit(fn, device, repeats: int) -> float:
+    with torch.no_grad():
+        fn()  # warm-up (cuFFT plans, allocator, lazy init)
+        _sync(device)
+        best = math.inf
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            _sync(device)
+            best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def speed_table(cfg: dict, device, repeats: int, with_3d: bool) -> list:
+    rows = []
+    cases = [(2, (128, 128), 32)] + ([(3, (64, 64, 64), 1)] if with_3d else [])
+    for spatial_dims, shape, batch in cases:
+        ae = NeurEPDiffAutoencoder.from_config({**cfg, "spatial_dims": spatial_dims}).to(device).eval()
+        g = torch.Generator().manual_seed(0)
+        src = torch.rand(batch, 1, *shape, generator=g).to(device)
+        tgt = torch.rand(batch, 1, *shape, generator=g).to(device)
+
+        def latent(ae=ae, src=src, tgt=tgt):
+            return ae.decode(ae.propagate(ae.encode(src, tgt)))
+
+        with torch.no_grad():
+            v0 = latent()[:, 0].contiguous()
+        t_latent = timeit(latent, device, repeats)
+        row = {"case": f"{spatial_dims}D {'x'.join(map(str, shape))} batch {batch}", "latent_s": t_latent}
+        for method in ("rk4", "euler"):
+            t = timeit(lambda m=method, v0=v0, ae=ae: shoot(v0, ae.metric, num_steps=ae.num_steps, method=m),
+                       device, repeats)
+            row[f"shoot_{method}_s"] = t
+            row[f"speedup_{method}"] = t / t_latent
+        rows.append(row)
+    return rows
+
+
+@torch.no_grad()
+def evaluate(ae: NeurEPDiffAutoencoder, split: dict, device, method: str, batch: int = 16) -> dict:
+    ae.eval()
+    ssim = SSIMMetric(spatial_dims=ae.spatial_dims, data_range=1.0, win_size=7, reduction="none")
+    acc: dict = {k: [] for k in ("rel", "rel_stationary", "mae", "deform", "ssim", "ssim_num", "fold", "fold_num")}
+    ssim0 = []
+    for i in range(0, len(split["source"]), batch):
+        s = split["source"][i : i + batch].to(device)
+        f = split["target"][i : i + batch].to(device)
+        out = ae(s, f)
+        ref = shoot(out["velocities"][:, 0], ae.metric, num_steps=ae.num_steps, method=method)
+        errs = geodesic_errors(out["velocities"], ref, pred_phi=out["phi"], pred_phi_inv=out["phi_inv"])
+        stationary = out["velocities"][:, :1].expand_as(ref)
+        acc["rel"].append(errs["velocity_relative_l2"])
+        acc["rel_stationary"].append(geodesic_errors(stationary, ref)["velocity_relative_l2"])
+        acc["mae"].append(errs["velocity_mae"])
+        acc["deform"].append(errs["deformation_error"])
+        phi_num, phi_inv_num = integrate(ref)
+        t = out["warped"].shape[1]
+        # SSIM of s o phi_t^-1 against the target at every t (the target is the t = 1 image)
+        acc["ssim"].append(torch.stack([ssim(out["warped"][:, k], f).reshape(-1) for k in range(t)], 1))
+        warped_num = torch.stack([warp(s, phi_inv_num[:, k]) for k in range(t)], 1)
+        acc["ssim_num"].append(torch.stack([ssim(warped_num[:, k], f).reshape(-1) for k in range(t)], 1))
+        acc["fold"].append(folding_fraction(out["phi"], sequence=True))
+        acc["fold_num"].append(folding_fraction(phi_num, sequence=True))
+        ssim0.append(ssim(s, f).reshape(-1))
+    res = {k: torch.cat(v).cpu() for k, v in acc.items()}
+    res["ssim_unregistered"] = torch.cat(ssim0).cpu()
+    return res
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    device = torch.device(args.device)
+    torch.manual_seed(args.seed)
+    metric = FluidMetric(alpha=3.0, gamma=1.0, power=3.0)  # the paper's operator, as in the cohort
+    cfg = dict(
+        spatial_dims=2, in_channels=1, latent_channels=args.latent_channels, downsample=args.downsample,
+        num_steps=args.num_steps, metric=metric.config(), fno_modes=args.fno_modes, fno_width=args.fno_width,
+        fno_layers=args.fno_layers, channels=args.channels,
+    )
+    report: dict = {"args": vars(args), "device": str(device)}
+    if device.type == "cuda":
+        report["device_name"] = torch.cuda.get_device_name(device)
+    ae = None
+    if not args.timing_only:
+        t0 = time.perf_counter()
+        datalist = simulate_brain_cohort(out / f"cohort_{args.size}", spatial_dims=2, size=args.size,
+                                         num_subjects=args.subjects, seed=args.seed)
+        train, val, test = (load_split(datalist, k) for k in ("training", "validation", "test"))
+        if args.data == "synthetic":
+            g = torch.Generator().manual_seed(args.seed + 1)
+            for split in (train, val, test):
+                v0 = metric.random_velocity(len(split["source"]), (args.size, args.size), generator=g,
+                                            max_displacement=args.synthetic_displacement)
+                _, phi_inv = integrate(shoot(v0, metric, num_steps=args.num_steps, method="rk4"))
+                split["target"] = warp(split["source"], phi_inv[:, -1])
+        sizes = " / ".join(f"{len(x['source'])} {n}" for x, n in ((train, "train"), (val, "val"), (test, "test")))
+        print(f"{args.data} pairs: {sizes} at {args.size}^2 ({time.perf_counter() - t0:.0f} s)")
+        ae = NeurEPDiffAutoencoder.from_config(cfg)
+        n_params = sum(p.numel() for p in ae.parameters())
+        print(f"model: {n_params / 1e6:.2f} M parameters, latent {ae.latent_shape((args.size, args.size))}")
+        loader = DataLoader(as_items(train), batch_size=args.batch_size, shuffle=True, num_workers=0)
+        val_loader = DataLoader(as_items(val), batch_size=args.batch_size, shuffle=False, num_workers=0)
+        t0 = time.perf_counter()
+        schedule = [(name, int(n)) for name, n in (item.split(":") for item in args.schedule.split(","))]
+        n_epochs = sum(n for _, n in schedule)
+        trainer = train_autoencoder(
+            ae, loader, device=device, schedule=schedule, lr=args.lr, weight_decay=args.weight_decay, sigma=args.sigma,
+            eta=args.eta, relative_weight=args.relative_weight, shooting_method=args.shooting_method,
+            val_loader=val_loader, val_interval=args.val_interval, checkpoint_dir=out / "checkpoints",
+            checkpoint_interval=max(n_epochs // 3, 1), resume=False, progress=False,
+        )
+        train_s = time.perf_counter() - t0
+        print(f"training: {schedule} ({n_epochs} epochs) in {train_s:.0f} s; validation: "
+              + ", ".join(f"{k}={v:.4g}" for k, v in trainer.evaluator.state.metrics.items()))
+        res = evaluate(ae, test, device, args.shooting_method)
+        steps = res["rel"].shape[1]
+        print(f"\nheld-out test split ({res['rel'].shape[0]} pairs), mean over pairs, t_k = k/{steps - 1}:")
+        header = ("t", "relL2 v", "relL2 v (stationary)", "MAE v", "phi err (vox)", "SSIM", "SSIM (EPDiff)", "fold",
+                  "fold (EPDiff)")
+        print(" | ".join(f"{h:>10s}" for h in header))
+        for k in range(steps):
+            keys = ("rel", "rel_stationary", "mae", "deform", "ssim", "ssim_num", "fold", "fold_num")
+            vals = [k / (steps - 1)] + [res[name][:, k].mean() for name in keys]
+            print(" | ".join(f"{float(v):10.4f}" for v in vals))
+        print(f"SSIM of the unregistered pairs: {res['ssim_unregistered'].mean():.4f}; "
+              f"max relL2 over steps 1..T: {res['rel'][:, 1:].mean(0).max():.4f}; "
+              f"folded voxels (any step, any pair): {int((res['fold'] > 0).sum())}")
+        plot = plot_geodesic_errors(
+            {"velocity_relative_l2": res["rel"], "velocity_mae": res["mae"], "deformation_error": res["deform"]},
+            out / "neurepdiff_errors.png", title="NeurEPDiff vs EPDiff (held-out pairs)",
+        )
+        print(f"curve: {plot}")
+        report.update(
+            train_seconds=train_s,
+            validation=trainer.evaluator.state.metrics,
+            per_step={k: v.mean(0).tolist() for k, v in res.items() if v.ndim == 2},
+            ssim_unregistered=float(res["ssim_unregistered"].mean()),
+        )
+    # the paper's geometry for the timing: 128^2 -> 16^2 latents (downsample 8), 64^3 -> 8^3
+    timing = {
+        "default channels": {**cfg, "downsample": 8, "channels": None},
+        "light channels (8, 16, 32)": {**cfg, "downsample": 8, "channels": [8, 16, 32]},
+    }
+    report["speed"] = {}
+    for name, tcfg in timing.items():
+        rows = speed_table(tcfg, device, args.timing_repeats, not args.no_3d_timing)
+        print(f"\nspeed on {device}, {name}, downsample 8, T={args.num_steps} (best of {args.timing_repeats}; "
+              "latent = encode+propagate+decode, shoot = EPDiff from the same v0):")
+        for r in rows:
+            print(f"  {r['case']:>22s}: latent {r['latent_s'] * 1e3:8.1f} ms | "
+                  f"shoot rk4 {r['shoot_rk4_s'] * 1e3:8.1f} ms ({r['speedup_rk4']:5.1f}x) | "
+                  f"shoot euler {r['shoot_euler_s'] * 1e3:8.1f} ms ({r['speedup_euler']:5.1f}x)")
+        report["speed"][name] = rows
+    (out / "neurepdiff_report.json").write_text(json.dumps(report, indent=2, default=str))
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""Geodesic loss: distance of a predicted velocity path to the EPDiff geodesic shot from its own v0."""
+
+from __future__ import annotations
+
+from typing import Optional, Union
+
+import torch
+from monai.utils import LossReduction
+from torch.nn.modules.loss import _Loss
+
+from monai_igg.geodesic import SHOOTING_METHODS, FluidMetric, shoot
+from monai_igg.losses.registration import reduce_loss
+
+__all__ = ["GeodesicLoss"]
+
+
+class GeodesicLoss(_Loss):
+    """``mse_weight * MSE + relative_weight * relL2`` between a predicted path and the EPDiff solution.
+
+    The reference ``v_hat`` is shot from ``velocities[:, 0]`` (the decoded ``v0``) with the same
+    number of steps ``T`` as the prediction, under ``torch.no_grad`` (a target: no gradient flows
+    through the solver). Index t of the prediction is compared with step t of the solution for
+    t = 1 .. T; t = 0 is excluded because ``v_hat_0 = v_0`` by construction, so v0 enters exactly
+    once (the authors' code compared a path shifted by one step: v0 twice, the last step missing).
+
+    Per pair: ``MSE = mean over (t, components, voxels) |v_t - v_hat_t|^2`` (voxels^2) and
+    ``relL2 = mean over t of ||v_t - v_hat_t|| / ||v_hat_t||``.
+
+    Args:
+        metric: :class:`FluidMetric` of the geodesic.
+        method: shooting scheme of the reference, ``"euler"`` (the paper's), ``"rk4"`` or ``"lagrangian"``.
+        mse_weight: weight of the MSE term (the paper's squared L2 distance, per voxel).
+        relative_weight: weight of the relative L2 term (scale-free, so small and large
+            deformations count alike); 0 by default because in joint training a scale-free
+            penalty rewards shrinking the whole geodesic (its relative nonlinearity vanishes with
+            ``|v0|``) more strongly than the image term can resist.
+        eps: added to ``||v_hat_t||`` to avoid 0 / 0 for a zero path.
+        reduction: ``"mean"`` | ``"sum"`` | ``"none"`` over the batch.
+
+    Raises:
+        ValueError: unknown ``method``, negative weights, a metric that is not a FluidMetric.
+    """
+
+    def __init__(
+        self,
+        metric: FluidMetric,
+        method: str = "rk4",
+        mse_weight: float = 1.0,
+        relative_weight: float = 0.0,
+        eps: float = 1e-6,
+        reduction: Union[LossReduction, str] = LossReduction.MEAN,
+    ) -> None:
+        super().__init__(reduction=LossReduction(reduction).value)
+        if not isinstance(metric, FluidMetric):
+            raise ValueError(f"metric must be a FluidMetric, got {type(metric).__name__}.")
+        if method not in SHOOTING_METHODS:
+            raise ValueError(f"method must be one of {SHOOTING_METHODS}, got {method!r}.")
+        if mse_weight < 0 or relative_weight < 0 or mse_weight + relative_weight == 0:
+            raise ValueError(
+                f"mse_weight and relative_weight must be >= 0 and not both 0, got {mse_weight}, {relative_weight}."
+            )
+        self.metric = metric
+        self.method = method
+        self.mse_weight = float(mse_weight)
+        self.relative_weight = float(relative_weight)
+        self.eps = float(eps)
+
+    @staticmethod
+    def _check_path(velocities: torch.Tensor, name: str) -> None:
+        if not isinstance(velocities, torch.Tensor) or velocities.ndim not in (5, 6):
+            shape = tuple(velocities.shape) if isinstance(velocities, torch.Tensor) else type(velocities).__name__
+            raise ValueError(f"{name} must have shape (B, T+1, D, *S) with D = 2 or 3, got {shape}.")
+        if velocities.shape[2] != velocities.ndim - 3 or velocities.shape[1] < 2:
+            raise ValueError(
+                f"{name} must have shape (B, T+1, D, *S) with D = len(S) and T >= 1, got {tuple(velocities.shape)}."
+            )
+
+    def reference(self, velocities: torch.Tensor) -> torch.Tensor:
+        """Numerical EPDiff geodesic from ``velocities[:, 0]`` with the same T, no gradient.
+
+        Args:
+            velocities: ``(B, T+1, D, *S)``.
+
+        Returns:
+            ``(B, T+1, D, *S)``, ``[:, 0]`` equal to ``velocities[:, 0]``.
+        """
+        self._check_path(velocities, "velocities")
+        with torch.no_grad():
+            return shoot(velocities[:, 0].detach(), self.metric, num_steps=velocities.shape[1] - 1, method=self.method)
+
+    def terms(self, velocities: torch.Tensor, reference: Optional[torch.Tensor] = None) -> dict[str, torch.Tensor]:
+        """Per-pair terms (no reduction).
+
+        Args:
+            velocities: predicted path ``(B, T+1, D, *S)``.
+            reference: optional precomputed numerical path of the same shape (e.g. to reuse one
+                shooting for loss and metrics); shot from ``velocities[:, 0]`` if omitted.
+
+        Returns:
+            dict of ``(B,)`` tensors ``"mse"``, ``"relative_l2"`` and ``"loss"`` (weighted sum), plus
+            ``"reference"`` (the target path, detached).
+
+        Raises:
+            ValueError: wrong shapes, or ``reference`` of a different shape.
+        """
+        self._check_path(velocities, "velocities")
+        if reference is None:
+            reference = self.reference(velocities)
+        elif reference.shape != velocities.shape:
+            raise ValueError(
+                f"reference must have the shape of velocities {tuple(velocities.shape)}, got {tuple(reference.shape)}."
+            )
+        reference = reference.detach()
+        diff = velocities[:, 1:] - reference[:, 1:]
+        mse = diff.square().flatten(2).mean(2).mean(1)
+        rel = (diff.flatten(2).norm(dim=2) / (reference[:, 1:].flatten(2).norm(dim=2) + self.eps)).mean(1)
+        return {
+            "mse": mse,
+            "relative_l2": rel,
+            "loss": self.mse_weight * mse + self.relative_weight * rel,
+            "reference": reference,
+        }
+
+    def forward(self, velocities: torch.Tensor, reference: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """
+        Args:
+            velocities: predicted path ``(B, T+1, D, *S)``.
+            reference: optional numerical path (see :meth:`terms`).
+
+        Returns:
+            scalar for ``reduction`` mean/sum, ``(B,)`` for ``"none"``.
+        """
+        return reduce_loss(self.terms(velocities, reference)["loss"], self.reduction)

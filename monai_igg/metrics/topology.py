@@ -1,0 +1,134 @@
+"""Topology metrics of deformations: Jacobian determinant minimum and folding fraction.
+
+A diffeomorphism has ``det D phi > 0`` everywhere; voxels with ``det <= 0`` are folded (the map
+is locally not invertible there). Determinants use the periodic central differences of
+:func:`monai_igg.geodesic.jacobian_determinant`, consistent with the rest of the package.
+Functions accept a single displacement ``(B, D, *S)`` or a sequence ``(B, T+1, D, *S)``.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Union
+
+import torch
+from monai.metrics import CumulativeIterationMetric
+from monai.metrics.utils import do_metric_reduction
+from monai.utils import MetricReduction
+
+from monai_igg.geodesic import jacobian_determinant
+
+__all__ = ["detjac", "detjac_min", "folding_fraction", "TopologyMetric", "TOPOLOGY_METRICS"]
+
+TOPOLOGY_METRICS = ("folding_fraction", "detjac_min")
+
+
+def _is_sequence(ddf: torch.Tensor, sequence: Optional[bool]) -> bool:
+    """Resolve the layout: ``(B, D, *S)`` (False) or ``(B, T+1, D, *S)`` (True)."""
+    if not isinstance(ddf, torch.Tensor) or ddf.ndim not in (4, 5, 6):
+        shape = tuple(ddf.shape) if isinstance(ddf, torch.Tensor) else type(ddf).__name__
+        raise ValueError(f"ddf must have shape (B, D, *S) or (B, T+1, D, *S), got {shape}.")
+    as_field = ddf.ndim in (4, 5) and ddf.shape[1] == ddf.ndim - 2
+    as_sequence = ddf.ndim in (5, 6) and ddf.shape[2] == ddf.ndim - 3
+    if sequence is None:
+        if as_field and as_sequence:
+            raise ValueError(
+                f"ddf of shape {tuple(ddf.shape)} is ambiguous (a 3D field or a 2D sequence): pass sequence=."
+            )
+        sequence = as_sequence
+    if (sequence and not as_sequence) or (not sequence and not as_field):
+        layout = "(B, T+1, D, *S)" if sequence else "(B, D, *S)"
+        raise ValueError(f"ddf must have shape {layout} with D = len(S), got {tuple(ddf.shape)}.")
+    return bool(sequence)
+
+
+def detjac(ddf: torch.Tensor, sequence: Optional[bool] = None) -> torch.Tensor:
+    """Jacobian determinant of ``id + ddf`` for a field or a sequence of fields.
+
+    Args:
+        ddf: displacement ``(B, D, *S)`` or ``(B, T+1, D, *S)`` in voxels.
+        sequence: force the layout (needed only when a shape fits both, e.g. ``(B, 3, 2, H, W)``).
+
+    Returns:
+        ``(B, 1, *S)`` or ``(B, T+1, *S)``.
+
+    Raises:
+        ValueError: if ``ddf`` is neither layout (``D`` must equal the number of spatial axes).
+    """
+    if not _is_sequence(ddf, sequence):
+        return jacobian_determinant(ddf)
+    b, t = ddf.shape[:2]
+    return jacobian_determinant(ddf.reshape(b * t, *ddf.shape[2:])).reshape(b, t, *ddf.shape[3:])
+
+
+def detjac_min(ddf: torch.Tensor, sequence: Optional[bool] = None) -> torch.Tensor:
+    """Minimum Jacobian determinant per map.
+
+    Args:
+        ddf: ``(B, D, *S)`` or ``(B, T+1, D, *S)``.
+        sequence: see :func:`detjac`.
+
+    Returns:
+        ``(B, 1)`` or ``(B, T+1)``; values <= 0 mean folding.
+    """
+    return detjac(ddf, sequence).flatten(2).amin(-1)
+
+
+def folding_fraction(ddf: torch.Tensor, threshold: float = 0.0, sequence: Optional[bool] = None) -> torch.Tensor:
+    """Fraction of voxels with ``det(I + D ddf) <= threshold``.
+
+    Args:
+        ddf: ``(B, D, *S)`` or ``(B, T+1, D, *S)``.
+        threshold: determinant at or below which a voxel counts as folded (0 by definition).
+        sequence: see :func:`detjac`.
+
+    Returns:
+        ``(B, 1)`` or ``(B, T+1)`` in [0, 1].
+    """
+    return (detjac(ddf, sequence).flatten(2) <= threshold).to(ddf.dtype).mean(-1)
+
+
+class TopologyMetric(CumulativeIterationMetric):
+    """Cumulative folding fraction or DetJac minimum of predicted deformations.
+
+    ``metric(y_pred)`` with ``y_pred`` a displacement ``(B, D, *S)`` or a sequence
+    ``(B, T+1, D, *S)`` (``y`` is ignored); values ``(B, 1)`` / ``(B, T+1)`` are buffered.
+
+    Args:
+        kind: ``"folding_fraction"`` or ``"detjac_min"``.
+        sequence: layout of ``y_pred`` (see :func:`detjac`); inferred when ``None``.
+        reduction: MONAI ``MetricReduction`` for :meth:`aggregate` (``"mean"`` default; use
+            ``"mean_batch"`` for per-step values). For ``"detjac_min"`` the worst case over a
+            data set is ``aggregate("none").min()``.
+        get_not_nans: also return the count of non-NaN values.
+
+    Raises:
+        ValueError: unknown ``kind``.
+    """
+
+    def __init__(
+        self,
+        kind: str = "folding_fraction",
+        sequence: Optional[bool] = None,
+        reduction: Union[MetricReduction, str] = MetricReduction.MEAN,
+        get_not_nans: bool = False,
+    ) -> None:
+        super().__init__()
+        if kind not in TOPOLOGY_METRICS:
+            raise ValueError(f"kind must be one of {TOPOLOGY_METRICS}, got {kind!r}.")
+        self.kind = kind
+        self.sequence = sequence
+        self.reduction = reduction
+        self.get_not_nans = get_not_nans
+
+    def _compute_tensor(self, y_pred: torch.Tensor, y: Optional[torch.Tensor] = None, **kwargs) -> torch.Tensor:
+        if self.kind == "folding_fraction":
+            return folding_fraction(y_pred, sequence=self.sequence)
+        return detjac_min(y_pred, sequence=self.sequence)
+
+    def aggregate(self, reduction: Union[MetricReduction, str, None] = None):
+        """Reduce the buffered values with ``reduction`` (default: the constructor's)."""
+        data = self.get_buffer()
+        if not isinstance(data, torch.Tensor):
+            raise ValueError(f"the data to aggregate must be a PyTorch Tensor, got {type(data)}.")
+        f, not_nans = do_metric_reduction(data, reduction or self.reduction)
+        return (f, not_nans) if self.get_not_nans else f

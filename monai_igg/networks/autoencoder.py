@@ -1,0 +1,616 @@
+"""NeurEPDiff autoencoder: stage 1 of IGG (Wu et al., IPMI 2025, Sec. 3.1).
+
+``encode(s, f) -> z0``  a low-resolution latent initial velocity (convolutional encoder);
+``propagate(z0) -> z``  the latent geodesic ``z_0 ... z_T`` by a Fourier neural operator;
+``decode(z) -> v``      full-resolution velocities ``v_0 ... v_T`` (decoder shared over t);
+``forward(s, f)``       the above plus the flow ``phi_t``, ``phi_t^-1`` and ``s o phi_t^-1``.
+
+Boundary model: the periodic torus of :mod:`monai_igg.geodesic`. Every convolution therefore uses
+circular padding, learned upsampling is a kernel-2 / stride-2 transposed convolution (no border
+effects) and the final upsampling is band-limited Fourier interpolation (exact on the torus), so
+the network never sees an artificial border that the geodesic core does not have.
+
+Smooth decoder output: the last convolution produces a field ``u`` and the velocity is
+``v = L^-e u`` (``e = velocity_smoothing``, default 1, i.e. ``v = K u``: the decoder predicts a
+momentum-like field and the metric's kernel maps it into V). ``K`` is a strong low-pass filter
+(``(1 + alpha |k|^2)^-3`` for the paper's metric), so decoded velocities are smooth by
+construction, the energy ``(L v, v) = (u, K u)`` is finite, and the Jacobian determinant of the
+integrated flow stays positive for moderate velocities. ``e = 0.5`` gives ``v = K^(1/2) u``
+(energy = ``||u||^2``) and ``e = 0`` switches the smoothing off. The decoder learns its output on
+a grid coarser than the image (by default 1/4 of the image size for ``downsample = 8``) and
+Fourier-interpolates it in the same FFT pass as ``K``: ``K`` leaves almost nothing above that
+grid's Nyquist frequency, and full-resolution convolutions for each of the T + 1 time points
+would cost more than shooting EPDiff itself.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from typing import Any, Mapping, Optional, Sequence, Union
+
+import torch
+import torch.nn as nn
+from monai.networks.blocks import ADN
+from monai.networks.layers import Conv
+
+from monai_igg.geodesic import FluidMetric, integrate, shoot, warp
+from monai_igg.networks.fno import LatentGeodesicPropagator
+
+__all__ = [
+    "PeriodicConvBlock",
+    "NeurEPDiffEncoder",
+    "NeurEPDiffDecoder",
+    "NeurEPDiffAutoencoder",
+    "fourier_upsample",
+    "metric_symbol",
+    "OUTPUT_KEYS",
+]
+
+ActType = Union[tuple, str, None]
+
+#: keys of the dictionary returned by :meth:`NeurEPDiffAutoencoder.forward`
+OUTPUT_KEYS = ("latents", "velocities", "phi", "phi_inv", "warped")
+
+
+class PeriodicConvBlock(nn.Sequential):
+    """Convolution with circular padding followed by MONAI's ``ADN`` (norm / dropout / activation).
+
+    Args:
+        spatial_dims: 2 or 3.
+        in_channels: input channels.
+        out_channels: output channels.
+        kernel_size: odd kernel size.
+        strides: stride (2 halves every axis).
+        act: activation, ``None`` for a plain convolution.
+        norm: normalisation (MONAI ``Norm`` name or (name, kwargs)), ``None`` by default because
+            instance/batch statistics would erase the amplitude of a velocity, which is information.
+
+    Raises:
+        ValueError: for an even ``kernel_size``.
+    """
+
+    def __init__(
+        self,
+        spatial_dims: int,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int = 3,
+        strides: int = 1,
+        act: ActType = "GELU",
+        norm: ActType = None,
+    ) -> None:
+        if kernel_size % 2 != 1:
+            raise ValueError(f"kernel_size must be odd, got {kernel_size}.")
+        conv = Conv[Conv.CONV, spatial_dims](
+            in_channels, out_channels, kernel_size=kernel_size, stride=strides,
+            padding=kernel_size // 2, padding_mode="circular",
+        )
+        layers: list[nn.Module] = [conv]
+        if act is not None or norm is not None:
+            layers.append(
+                ADN(ordering="NA", in_channels=out_channels, act=act, norm=norm, norm_dim=spatial_dims)
+            )
+        super().__init__(*layers)
+
+
+def _check_downsample(downsample: int) -> int:
+    if not isinstance(downsample, int) or downsample < 1 or downsample & (downsample - 1):
+        raise ValueError(f"downsample must be a power of two >= 1, got {downsample!r}.")
+    return int(math.log2(downsample))
+
+
+def _default_channels(levels: int, base: int = 16, cap: int = 128) -> tuple[int, ...]:
+    return tuple(min(base * 2**i, cap) for i in range(max(levels, 1)))
+
+
+class NeurEPDiffEncoder(nn.Module):
+    """``E(s, f) -> z0``: convolutional encoder of an image pair into a latent velocity.
+
+    ``log2(downsample)`` levels, each a stride-2 block (the first one reads the concatenated pair
+    directly, so no convolution runs at full resolution) followed by ``blocks_per_level``
+    stride-1 blocks; then a 1x1 head to ``latent_channels`` (no activation: the latent is signed).
+
+    Args:
+        spatial_dims: 2 or 3.
+        in_channels: channels of each image (the pair is concatenated: 2 * in_channels inputs).
+        latent_channels: C of ``z0``.
+        downsample: total downsampling factor, a power of two.
+        channels: feature channels per level (``log2(downsample)`` entries; one entry if 1).
+        blocks_per_level: stride-1 blocks after each downsampling block.
+        act, norm: see :class:`PeriodicConvBlock`.
+    """
+
+    def __init__(
+        self,
+        spatial_dims: int,
+        in_channels: int,
+        latent_channels: int,
+        downsample: int = 8,
+        channels: Optional[Sequence[int]] = None,
+        blocks_per_level: int = 1,
+        act: ActType = "GELU",
+        norm: ActType = None,
+    ) -> None:
+        super().__init__()
+        levels = _check_downsample(downsample)
+        chans = tuple(channels) if channels is not None else _default_channels(levels)
+        if len(chans) != max(levels, 1):
+            raise ValueError(
+                f"channels needs {max(levels, 1)} entries for downsample={downsample}, got {tuple(chans)}."
+            )
+        if blocks_per_level < 0:
+            raise ValueError(f"blocks_per_level must be >= 0, got {blocks_per_level}.")
+        blocks: list[nn.Module] = []
+        prev = 2 * in_channels
+        for i in range(max(levels, 1)):
+            stride = 2 if levels > 0 else 1
+            blocks.append(PeriodicConvBlock(spatial_dims, prev, chans[i], strides=stride, act=act, norm=norm))
+            blocks.extend(
+                PeriodicConvBlock(spatial_dims, chans[i], chans[i], act=act, norm=norm) for _ in range(blocks_per_level)
+            )
+            prev = chans[i]
+        self.features = nn.Sequential(*blocks)
+        self.head = Conv[Conv.CONV, spatial_dims](prev, latent_channels, kernel_size=1)
+
+    def forward(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """(B, C_in, *S) x 2 -> (B, latent_channels, *S / downsample); validated by the autoencoder."""
+        return self.head(self.features(torch.cat([source, target], dim=1)))
+
+
+def _pad_spectrum(xf: torch.Tensor, small: tuple, size: tuple) -> torch.Tensor:
+    """Zero-pad an ``rfftn`` spectrum of grid ``small`` to the ``rfftn`` layout of grid ``size``."""
+    out = xf.new_zeros((*xf.shape[:2], *size[:-1], size[-1] // 2 + 1))
+    per_axis = []
+    for n, big in zip(small[:-1], size[:-1]):
+        pos, neg = (n + 1) // 2, (n - 1) // 2  # k = 0..pos-1 and k = -neg..-1, no Nyquist
+        blocks = [(slice(0, pos), slice(0, pos))]
+        if neg > 0:
+            blocks.append((slice(n - neg, n), slice(big - neg, big)))
+        per_axis.append(blocks)
+    last = (small[-1] + 1) // 2
+    for combo in itertools.product(*per_axis):
+        src = (slice(None), slice(None), *[c[0] for c in combo], slice(0, last))
+        dst = (slice(None), slice(None), *[c[1] for c in combo], slice(0, last))
+        out[dst] = xf[src]
+    return out
+
+
+def fourier_upsample(
+    x: torch.Tensor, spatial_size: Sequence[int], multiplier: Optional[torch.Tensor] = None
+) -> torch.Tensor:
+    """Band-limited (trigonometric) interpolation of a periodic field onto a finer grid.
+
+    The spectrum of ``x`` is zero-padded: every frequency strictly below the coarse Nyquist
+    frequency is kept, the Nyquist bin of an even axis is dropped (it has no unique continuation).
+    A field made of those frequencies is reproduced exactly at the fine grid points, and the
+    operation commutes with periodic shifts: it is the interpolation that matches the torus.
+
+    Args:
+        x: ``(N, C, *s)`` real tensor.
+        spatial_size: target ``S`` with ``S[d] >= s[d]`` for every axis.
+        multiplier: optional Fourier multiplier on the ``rfftn`` grid of ``S``
+            (shape ``(*S[:-1], S[-1] // 2 + 1)``), applied in the same pass (e.g. the symbol of ``K``),
+            so that interpolation and smoothing cost a single full-resolution inverse FFT.
+
+    Returns:
+        ``(N, C, *S)``.
+
+    Raises:
+        ValueError: wrong number of axes or a target smaller than ``x``.
+    """
+    small = tuple(x.shape[2:])
+    size = tuple(int(n) for n in spatial_size)
+    if len(size) != len(small) or any(b < a for a, b in zip(small, size)):
+        raise ValueError(f"spatial_size {size} must have {len(small)} entries >= the input size {small}.")
+    dims = tuple(range(2, x.ndim))
+    xf = torch.fft.rfftn(x, dim=dims)
+    if size != small:
+        # irfftn divides by the number of fine voxels
+        xf = _pad_spectrum(xf, small, size) * (math.prod(size) / math.prod(small))
+    elif multiplier is None:
+        return x
+    if multiplier is not None:
+        xf = xf * multiplier
+    return torch.fft.irfftn(xf, s=size, dim=dims)
+
+
+def metric_symbol(metric: FluidMetric, spatial_shape: Sequence[int], exponent: float, device=None, dtype=None):
+    """Fourier symbol of ``L^exponent`` on the ``rfftn`` grid of ``spatial_shape``.
+
+    Obtained from :meth:`FluidMetric.apply` on a unit impulse, so it is exactly the operator the
+    geodesic core applies, whatever its discretisation. Shape ``(*S[:-1], S[-1] // 2 + 1)``, real.
+    """
+    shape = tuple(int(n) for n in spatial_shape)
+    delta = torch.zeros((1, 1, *shape), dtype=torch.float64)
+    delta[(0, 0) + (0,) * len(shape)] = 1.0
+    sym = torch.fft.rfftn(metric.apply(delta, exponent), dim=tuple(range(2, 2 + len(shape))))[0, 0].real
+    return sym.to(device=device, dtype=dtype or torch.get_default_dtype())
+
+
+class NeurEPDiffDecoder(nn.Module):
+    """``D(z_t) -> v_t``: latent velocity to a full-resolution velocity field.
+
+    Convolutions at the latent grid, then ``learned_levels`` stages of learned upsampling by 2
+    (transposed convolution, kernel 2, stride 2: periodic-exact) each followed by
+    ``blocks_per_level`` circular convolutions, a final convolution to
+    ``spatial_dims`` components, then :func:`fourier_upsample` for the remaining factor and the
+    metric smoothing ``v = L^-velocity_smoothing u`` (see the module docstring).
+
+    Why not learn every level: ``v = K u`` has almost no energy above a quarter of the image
+    Nyquist frequency (``K`` attenuates it by ~20x for the paper's metric), so band-limited
+    interpolation from a grid 2-4x coarser loses almost nothing, while full-resolution convolutions,
+    run for every one of the T + 1 time points, would make decoding slower than shooting EPDiff.
+
+    Args:
+        spatial_dims: 2 or 3.
+        latent_channels: C of ``z``.
+        downsample: upsampling factor, a power of two.
+        metric: :class:`FluidMetric` used for the output smoothing.
+        channels: feature channels per level, as for the encoder (used in reverse order).
+        velocity_smoothing: exponent ``e`` of ``v = L^-e u``; 0 disables the smoothing.
+        learned_levels: number of learned x2 stages (0 .. log2(downsample)); None: all but the
+            last two (at least 1 when ``downsample > 1``).
+        blocks_per_level: stride-1 blocks at the latent grid and after each upsampling.
+        act, norm: see :class:`PeriodicConvBlock`.
+
+    Raises:
+        ValueError: ``learned_levels`` out of range, negative ``velocity_smoothing``, wrong ``channels``.
+    """
+
+    def __init__(
+        self,
+        spatial_dims: int,
+        latent_channels: int,
+        downsample: int,
+        metric: FluidMetric,
+        channels: Optional[Sequence[int]] = None,
+        velocity_smoothing: float = 1.0,
+        learned_levels: Optional[int] = None,
+        blocks_per_level: int = 1,
+        act: ActType = "GELU",
+        norm: ActType = None,
+    ) -> None:
+        super().__init__()
+        levels = _check_downsample(downsample)
+        chans = tuple(channels) if channels is not None else _default_channels(levels)
+        if len(chans) != max(levels, 1):
+            raise ValueError(
+                f"channels needs {max(levels, 1)} entries for downsample={downsample}, got {tuple(chans)}."
+            )
+        if velocity_smoothing < 0:
+            raise ValueError(f"velocity_smoothing must be >= 0, got {velocity_smoothing}.")
+        if learned_levels is None:
+            learned_levels = max(levels - 2, min(levels, 1))
+        if not 0 <= learned_levels <= levels:
+            raise ValueError(
+                f"learned_levels must be in [0, {levels}] for downsample={downsample}, got {learned_levels}."
+            )
+        self.metric = metric
+        self.velocity_smoothing = float(velocity_smoothing)
+        self.learned_levels = int(learned_levels)
+        self.spectral_factor = 2 ** (levels - learned_levels)
+        # symbols of L^-e per (grid, device, dtype): not parameters, never saved
+        self._symbols: dict = {}
+        if blocks_per_level < 0:
+            raise ValueError(f"blocks_per_level must be >= 0, got {blocks_per_level}.")
+        top = chans[max(levels, 1) - 1]
+        blocks: list[nn.Module] = [PeriodicConvBlock(spatial_dims, latent_channels, top, act=act, norm=norm)]
+        blocks.extend(PeriodicConvBlock(spatial_dims, top, top, act=act, norm=norm) for _ in range(blocks_per_level))
+        prev = top
+        for i in reversed(range(levels - learned_levels, levels)):
+            out = chans[i - 1] if i > 0 else chans[0]
+            # kernel 2 / stride 2: every input voxel paints its own 2^d block, so the upsampling has
+            # no boundary (exact on the torus) and costs a 1x1-like convolution at the coarse grid
+            blocks.append(Conv[Conv.CONVTRANS, spatial_dims](prev, out, kernel_size=2, stride=2))
+            blocks.append(ADN(ordering="NA", in_channels=out, act=act, norm=norm, norm_dim=spatial_dims))
+            blocks.extend(
+                PeriodicConvBlock(spatial_dims, out, out, act=act, norm=norm) for _ in range(blocks_per_level)
+            )
+            prev = out
+        blocks.append(PeriodicConvBlock(spatial_dims, prev, spatial_dims, act=None, norm=None))
+        self.features = nn.Sequential(*blocks)
+
+    def _symbol(self, spatial_shape: tuple, device, dtype) -> torch.Tensor:
+        key = (spatial_shape, str(device), dtype)
+        sym = self._symbols.get(key)
+        if sym is None:
+            sym = metric_symbol(self.metric, spatial_shape, -self.velocity_smoothing, device=device, dtype=dtype)
+            self._symbols[key] = sym
+        return sym
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        """(N, latent_channels, *s) -> (N, spatial_dims, *s * downsample)."""
+        u = self.features(z)
+        size = tuple(n * self.spectral_factor for n in u.shape[2:])
+        sym = self._symbol(size, u.device, u.dtype) if self.velocity_smoothing > 0 else None
+        return fourier_upsample(u, size, multiplier=sym)
+
+
+class NeurEPDiffAutoencoder(nn.Module):
+    """NeurEPDiff autoencoder whose latent space carries EPDiff geodesics (IGG stage 1).
+
+    Args:
+        spatial_dims: 2 or 3.
+        in_channels: channels of the source and target images.
+        latent_channels: C of the latent velocity (paper: 20).
+        downsample: factor between image and latent grids, a power of two (paper: 8, 128^2 -> 16^2).
+        num_steps: T, the number of geodesic steps; latents/velocities have T + 1 time points.
+        metric: the :class:`FluidMetric` of the geodesics (or its ``config()`` dict).
+        fno_modes: Fourier modes per axis of the propagator.
+        fno_width: channels inside the propagator.
+        fno_layers: Fourier layers per propagation step.
+        residual_propagation: ``z_{t+1} = z_t + G(z_t) / T`` (default) or ``z_{t+1} = G(z_t)``.
+        channels: encoder/decoder feature channels per level (``log2(downsample)`` entries).
+        velocity_smoothing: exponent ``e`` of the decoder output map ``v = L^-e u`` (default 1 = ``K``).
+        decoder_levels: learned x2 upsampling stages of the decoder, the rest is Fourier
+            interpolation (see :class:`NeurEPDiffDecoder`; None: its default).
+        blocks_per_level: stride-1 convolution blocks per resolution level in encoder and decoder.
+        act: activation of every block (smooth GELU by default).
+        norm: optional normalisation of the encoder/decoder blocks (default none).
+
+    Raises:
+        ValueError: for unsupported ``spatial_dims``, a ``downsample`` that is not a power of two,
+            ``num_steps < 1`` or a ``metric`` that is neither a FluidMetric nor its config.
+
+    Example::
+
+        ae = NeurEPDiffAutoencoder(spatial_dims=2, in_channels=1, latent_channels=20, downsample=8,
+                                   num_steps=7, metric=FluidMetric(3.0, 1.0, 3), fno_modes=8, fno_width=20)
+        z0 = ae.encode(source, target)   # (B, 20, 16, 16) for 128^2 inputs
+        z = ae.propagate(z0)             # (B, 8, 20, 16, 16), z[:, 0] is z0
+        v = ae.decode(z)                 # (B, 8, 2, 128, 128)
+        out = ae(source, target)         # dict, see forward()
+    """
+
+    def __init__(
+        self,
+        spatial_dims: int = 2,
+        in_channels: int = 1,
+        latent_channels: int = 20,
+        downsample: int = 8,
+        num_steps: int = 7,
+        metric: Union[FluidMetric, Mapping[str, Any], None] = None,
+        fno_modes: int = 8,
+        fno_width: int = 20,
+        fno_layers: int = 4,
+        residual_propagation: bool = True,
+        channels: Optional[Sequence[int]] = None,
+        velocity_smoothing: float = 1.0,
+        decoder_levels: Optional[int] = None,
+        blocks_per_level: int = 1,
+        act: ActType = "GELU",
+        norm: ActType = None,
+    ) -> None:
+        super().__init__()
+        if spatial_dims not in (2, 3):
+            raise ValueError(f"spatial_dims must be 2 or 3, got {spatial_dims}.")
+        if in_channels < 1 or latent_channels < 1:
+            raise ValueError(
+                f"in_channels and latent_channels must be >= 1, got {in_channels}, {latent_channels}."
+            )
+        if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
+            raise ValueError(f"num_steps must be an integer >= 1, got {num_steps!r}.")
+        _check_downsample(downsample)
+        if metric is None:
+            metric = FluidMetric()
+        elif isinstance(metric, Mapping):
+            metric = FluidMetric(**metric)
+        elif not isinstance(metric, FluidMetric):
+            raise ValueError(f"metric must be a FluidMetric or its config dict, got {type(metric).__name__}.")
+        self.spatial_dims = spatial_dims
+        self.in_channels = in_channels
+        self.latent_channels = latent_channels
+        self.downsample = downsample
+        self.num_steps = num_steps
+        self.metric = metric
+        # Everything needed to rebuild the model from a checkpoint (plain Python types only so that
+        # torch.load(weights_only=True) accepts it).
+        self.config: dict[str, Any] = {
+            "spatial_dims": spatial_dims,
+            "in_channels": in_channels,
+            "latent_channels": latent_channels,
+            "downsample": downsample,
+            "num_steps": num_steps,
+            "metric": metric.config(),
+            "fno_modes": fno_modes,
+            "fno_width": fno_width,
+            "fno_layers": fno_layers,
+            "residual_propagation": residual_propagation,
+            "channels": list(channels) if channels is not None else None,
+            "velocity_smoothing": float(velocity_smoothing),
+            "decoder_levels": decoder_levels,
+            "blocks_per_level": blocks_per_level,
+            "act": act,
+            "norm": norm,
+        }
+        self.encoder = NeurEPDiffEncoder(
+            spatial_dims, in_channels, latent_channels, downsample, channels=channels,
+            blocks_per_level=blocks_per_level, act=act, norm=norm,
+        )
+        self.propagator = LatentGeodesicPropagator(
+            spatial_dims, latent_channels, num_steps=num_steps, width=fno_width, modes=fno_modes,
+            num_layers=fno_layers, act=act, residual=residual_propagation,
+        )
+        self.decoder = NeurEPDiffDecoder(
+            spatial_dims, latent_channels, downsample, metric, channels=channels,
+            velocity_smoothing=velocity_smoothing, learned_levels=decoder_levels,
+            blocks_per_level=blocks_per_level, act=act, norm=norm,
+        )
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> NeurEPDiffAutoencoder:
+        """Rebuild a model from :attr:`config` (e.g. stored beside the weights in a checkpoint)."""
+        return cls(**dict(config))
+
+    # ------------------------------------------------------------------ shapes and checks
+    def latent_shape(self, spatial_shape: Sequence[int]) -> tuple[int, ...]:
+        """Shape ``(C, *s)`` of ``z0`` for images of spatial shape ``S`` (``s = S / downsample``).
+
+        Raises:
+            ValueError: wrong number of axes or a size not divisible by ``downsample``.
+        """
+        spatial_shape = tuple(int(n) for n in spatial_shape)
+        self._check_spatial(spatial_shape, "spatial_shape")
+        return (self.latent_channels, *[n // self.downsample for n in spatial_shape])
+
+    def _check_spatial(self, spatial_shape: tuple[int, ...], name: str) -> None:
+        if len(spatial_shape) != self.spatial_dims:
+            raise ValueError(f"{name} must have {self.spatial_dims} spatial axes, got {spatial_shape}.")
+        if any(n % self.downsample or n < self.downsample for n in spatial_shape):
+            raise ValueError(
+                f"every spatial size of {name} must be a positive multiple of downsample={self.downsample}, "
+                f"got {spatial_shape}."
+            )
+
+    def _check_pair(self, source: torch.Tensor, target: torch.Tensor) -> None:
+        for name, x in (("source", source), ("target", target)):
+            if not isinstance(x, torch.Tensor) or x.ndim != self.spatial_dims + 2:
+                shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+                raise ValueError(
+                    f"{name} must have shape (B, {self.in_channels}, *S) with {self.spatial_dims} "
+                    f"spatial dims, got {shape}."
+                )
+            if x.shape[1] != self.in_channels:
+                raise ValueError(
+                    f"{name} must have in_channels={self.in_channels} channels, got shape {tuple(x.shape)}."
+                )
+        if source.shape != target.shape:
+            raise ValueError(
+                f"source and target must have the same shape, got {tuple(source.shape)} and "
+                f"{tuple(target.shape)}."
+            )
+        self._check_spatial(tuple(source.shape[2:]), f"source (shape {tuple(source.shape)})")
+
+    def _check_latent(self, z: torch.Tensor, name: str, sequence: bool) -> None:
+        rank = self.spatial_dims + (3 if sequence else 2)
+        cdim = 2 if sequence else 1
+        layout = "(B, T+1, C, *s)" if sequence else "(B, C, *s)"
+        if not isinstance(z, torch.Tensor) or z.ndim != rank or z.shape[cdim] != self.latent_channels:
+            shape = tuple(z.shape) if isinstance(z, torch.Tensor) else type(z).__name__
+            raise ValueError(f"{name} must have shape {layout} with C={self.latent_channels}, got {shape}.")
+
+    # ------------------------------------------------------------------ the three maps
+    def encode(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Latent initial velocity of a pair.
+
+        Args:
+            source: template images ``(B, in_channels, *S)``.
+            target: target images of the same shape.
+
+        Returns:
+            ``z0``: ``(B, latent_channels, *S / downsample)``.
+
+        Raises:
+            ValueError: mismatched shapes, wrong channel count or rank, sizes not divisible by downsample.
+        """
+        self._check_pair(source, target)
+        return self.encoder(source, target)
+
+    def propagate(self, z0: torch.Tensor, num_steps: Optional[int] = None) -> torch.Tensor:
+        """Latent geodesic by the FNO propagator.
+
+        Args:
+            z0: ``(B, C, *s)``.
+            num_steps: override T (default ``self.num_steps``).
+
+        Returns:
+            ``(B, T+1, C, *s)`` with ``[:, 0] == z0``.
+        """
+        self._check_latent(z0, "z0", sequence=False)
+        return self.propagator(z0, num_steps=num_steps)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """Full-resolution velocities, one decoder shared over all time points.
+
+        Args:
+            z: latent geodesic ``(B, T+1, C, *s)`` or a single latent ``(B, C, *s)``.
+
+        Returns:
+            ``(B, T+1, spatial_dims, *s * downsample)`` (or ``(B, spatial_dims, *S)`` for a single latent).
+
+        Raises:
+            ValueError: wrong rank or channel count.
+        """
+        if isinstance(z, torch.Tensor) and z.ndim == self.spatial_dims + 2:
+            self._check_latent(z, "z", sequence=False)
+            return self.decoder(z)
+        self._check_latent(z, "z", sequence=True)
+        b, t = z.shape[:2]
+        v = self.decoder(z.reshape(b * t, *z.shape[2:]))
+        return v.reshape(b, t, *v.shape[1:])
+
+    def flow(self, source: torch.Tensor, velocities: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Integrate velocities and deform the source at every time point.
+
+        Args:
+            source: ``(B, in_channels, *S)``.
+            velocities: ``(B, T+1, D, *S)``.
+
+        Returns:
+            dict with ``phi``, ``phi_inv`` (displacements ``(B, T+1, D, *S)``) and ``warped``
+            (``source o phi_t^-1``, ``(B, T+1, in_channels, *S)``).
+        """
+        phi, phi_inv = integrate(velocities)
+        b, t = phi_inv.shape[:2]
+        src = source.to(velocities.dtype).unsqueeze(1).expand(b, t, *source.shape[1:])
+        warped = warp(src.reshape(b * t, *source.shape[1:]), phi_inv.reshape(b * t, *phi_inv.shape[2:]))
+        return {"phi": phi, "phi_inv": phi_inv, "warped": warped.reshape(b, t, *source.shape[1:])}
+
+    def forward(
+        self,
+        source: torch.Tensor,
+        target: torch.Tensor,
+        deform: bool = True,
+        path: str = "latent",
+        shooting_method: str = "rk4",
+    ) -> dict[str, torch.Tensor]:
+        """Encode, propagate, decode and (optionally) integrate and warp.
+
+        Args:
+            source: ``(B, in_channels, *S)`` template images.
+            target: ``(B, in_channels, *S)`` target images.
+            deform: also integrate the flow and warp the source (skip for latent-only use).
+            path: ``"latent"`` (default): the learned path ``D(G^t(z0))``; ``"numerical"``: the EPDiff
+                geodesic shot from the decoded ``v0 = D(z0)`` with ``shooting_method`` and the same T,
+                differentiable, so encoder and decoder can be trained as amortised LDDMM before the
+                propagator is (the "autoencoder" stage); ``"both"``: the latent path plus the numerical
+                one from the same ``v0`` (the training target of the propagator and, in the paper's
+                loss, the deformation of the image term). A ``forward`` option rather than separate
+                methods so that a ``DistributedDataParallel`` wrapper sees every training pass.
+            shooting_method: ``"euler"`` | ``"rk4"`` | ``"lagrangian"`` for the numerical path.
+
+        Returns:
+            dict with keys
+
+            - ``"latents"``: ``(B, T+1, C, *s)``, the latent geodesic, ``[:, 0]`` is ``z0``
+              (``(B, 1, C, *s)``, just ``z0``, for ``path="numerical"``);
+            - ``"velocities"``: ``(B, T+1, D, *S)``, decoded ``v_t`` (``[:, 0]`` is ``v0 = D(z0)``)
+              -- the EPDiff solution for ``path="numerical"``;
+            - ``"phi"``, ``"phi_inv"``: ``(B, T+1, D, *S)`` displacements of ``phi_t`` and ``phi_t^-1``,
+              ``[:, 0]`` zero (only if ``deform``; for ``path="both"`` they are not computed);
+            - ``"warped"``: ``(B, T+1, in_channels, *S)``, ``source o phi_t^-1``; ``[:, -1]`` should match
+              the target (only if ``deform``; not for ``path="both"``);
+            - ``path="both"`` only: ``"numerical_velocities"`` ``(B, T+1, D, *S)`` and, if ``deform``,
+              ``"numerical_phi"``, ``"numerical_phi_inv"``, ``"numerical_warped"`` of that path.
+
+        Raises:
+            ValueError: see :meth:`encode`; unknown ``path``.
+        """
+        if path not in ("latent", "numerical", "both"):
+            raise ValueError(f"path must be 'latent', 'numerical' or 'both', got {path!r}.")
+        z0 = self.encode(source, target)
+        if path == "numerical":
+            velocities = shoot(self.decode(z0), self.metric, num_steps=self.num_steps, method=shooting_method)
+            out = {"latents": z0.unsqueeze(1), "velocities": velocities}
+        else:
+            z = self.propagate(z0)
+            out = {"latents": z, "velocities": self.decode(z)}
+        if path == "both":
+            numerical = shoot(out["velocities"][:, 0], self.metric, num_steps=self.num_steps, method=shooting_method)
+            out["numerical_velocities"] = numerical
+            if deform:
+                out.update({f"numerical_{k}": v for k, v in self.flow(source, numerical).items()})
+        elif deform:
+            out.update(self.flow(source, out["velocities"]))
+        return out

@@ -1,0 +1,294 @@
+"""Fourier neural operator (FNO) layers, generic over 2D and 3D.
+
+The latent geodesic propagator of NeurEPDiff (IGG, Wu et al. 2025, Eq. 3) is a stack of layers
+``sigma(W z + H z)``: a local linear map ``W`` (a 1x1 convolution) plus a global convolution ``H``
+whose kernel is parameterised directly in the Fourier domain on the lowest modes. Because the
+spectral weights are tied to frequencies (not to grid positions), a layer runs unchanged on
+any spatial size: that is the resolution agnosticism of neural operators.
+
+The latent grid is periodic (the torus of the geodesic core), which is exactly the domain on
+which the FFT-based global convolution is exact, so no padding is involved anywhere here.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Optional, Sequence, Union
+
+import torch
+import torch.nn as nn
+from monai.networks.layers import Conv
+from monai.networks.layers.utils import get_act_layer
+
+__all__ = ["SpectralConv", "FNOBlock", "FNO", "LatentGeodesicPropagator"]
+
+ActType = Union[tuple, str, None]
+
+
+def _check_field(x: torch.Tensor, spatial_dims: int, channels: int, name: str) -> None:
+    if x.ndim != spatial_dims + 2:
+        raise ValueError(
+            f"{name} must have shape (B, C, *S) with {spatial_dims} spatial dims, got shape {tuple(x.shape)}."
+        )
+    if x.shape[1] != channels:
+        raise ValueError(f"{name} must have {channels} channels, got shape {tuple(x.shape)}.")
+
+
+class SpectralConv(nn.Module):
+    """Global convolution parameterised by complex weights on the lowest Fourier modes.
+
+    ``y = irfftn( R * rfftn(x) )`` where ``R`` is a learned complex matrix (in_channels x
+    out_channels) per retained frequency. Retained frequencies are ``|k_d| < modes`` along every
+    non-last spatial axis (both the positive and the negative "corner" blocks of the full FFT
+    axes) and ``0 <= k < modes`` along the last axis (the half-spectrum of ``rfftn``). On a grid
+    too small for ``modes`` the available frequencies are used (a sub-block of the same weights),
+    so the layer is defined on any resolution.
+
+    Args:
+        spatial_dims: number of spatial dimensions, 2 or 3.
+        in_channels: input channels.
+        out_channels: output channels.
+        modes: number of retained modes per axis (int or one per spatial axis).
+
+    Raises:
+        ValueError: if ``spatial_dims`` is not 2 or 3, channels are not positive or a mode count < 1.
+    """
+
+    def __init__(
+        self, spatial_dims: int, in_channels: int, out_channels: int, modes: Union[int, Sequence[int]]
+    ) -> None:
+        super().__init__()
+        if spatial_dims not in (2, 3):
+            raise ValueError(f"spatial_dims must be 2 or 3, got {spatial_dims}.")
+        if in_channels < 1 or out_channels < 1:
+            raise ValueError(f"in_channels and out_channels must be >= 1, got {in_channels}, {out_channels}.")
+        modes_t = (int(modes),) * spatial_dims if isinstance(modes, int) else tuple(int(m) for m in modes)
+        if len(modes_t) != spatial_dims or min(modes_t) < 1:
+            raise ValueError(f"modes must be >= 1 per axis ({spatial_dims} axes), got {modes}.")
+        self.spatial_dims = spatial_dims
+        self.in_channels = in_channels
+        self.out_channels = out_channels
+        self.modes = modes_t
+        # Non-last axes store 2*m frequencies (first m: k = 0..m-1, last m: k = -m..-1);
+        # the last axis stores k = 0..m-1. Real storage with a trailing (re, im) axis so that
+        # module.to(dtype) / .double() convert the weights like every other parameter.
+        shape = (in_channels, out_channels, *[2 * m for m in modes_t[:-1]], modes_t[-1], 2)
+        scale = 1.0 / (in_channels * out_channels)
+        self.weight = nn.Parameter(scale * torch.rand(shape))
+
+    def _blocks(self, spatial_shape: Sequence[int]):
+        """Yield (spectrum index, weight index) pairs of slices, one per corner block."""
+        per_axis = []
+        for n, m in zip(spatial_shape[:-1], self.modes[:-1]):
+            pos = min(m, (n + 1) // 2)  # k = 0 .. pos-1
+            neg = min(m, n // 2)  # k = -neg .. -1 (never overlaps the positive block)
+            options = [(slice(0, pos), slice(0, pos))]
+            if neg > 0:
+                options.append((slice(n - neg, n), slice(2 * m - neg, 2 * m)))
+            per_axis.append(options)
+        last = min(self.modes[-1], spatial_shape[-1] // 2 + 1)
+        for combo in itertools.product(*per_axis):
+            spec_idx = (slice(None), slice(None), *[c[0] for c in combo], slice(0, last))
+            w_idx = (slice(None), slice(None), *[c[1] for c in combo], slice(0, last))
+            yield spec_idx, w_idx
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """
+        Args:
+            x: (B, in_channels, *S) real tensor, any spatial size S.
+
+        Returns:
+            (B, out_channels, *S) tensor of the same dtype.
+
+        Raises:
+            ValueError: on a wrong number of dimensions or channels.
+        """
+        _check_field(x, self.spatial_dims, self.in_channels, "x")
+        spatial_shape = tuple(x.shape[2:])
+        dims = tuple(range(2, 2 + self.spatial_dims))
+        x_ft = torch.fft.rfftn(x, dim=dims)
+        weight = torch.view_as_complex(self.weight.to(x.dtype).contiguous())
+        out_ft = x_ft.new_zeros((x.shape[0], self.out_channels, *x_ft.shape[2:]))
+        for spec_idx, w_idx in self._blocks(spatial_shape):
+            out_ft[spec_idx] = torch.einsum("bi...,io...->bo...", x_ft[spec_idx], weight[w_idx])
+        return torch.fft.irfftn(out_ft, s=spatial_shape, dim=dims)
+
+    def extra_repr(self) -> str:
+        channels = f"{self.in_channels}->{self.out_channels}"
+        return f"spatial_dims={self.spatial_dims}, channels={channels}, modes={self.modes}"
+
+
+class FNOBlock(nn.Module):
+    """One Fourier layer ``act(W x + H x)``: pointwise linear map plus spectral convolution.
+
+    Args:
+        spatial_dims: 2 or 3.
+        channels: input and output channels (the operator width).
+        modes: Fourier modes kept per axis by ``H``.
+        act: activation (MONAI ``Act`` name or (name, kwargs)); a smooth one (GELU default)
+            keeps the latent evolution smooth, as in the paper. ``None`` for a linear layer.
+
+    Raises:
+        ValueError: see :class:`SpectralConv`.
+    """
+
+    def __init__(
+        self, spatial_dims: int, channels: int, modes: Union[int, Sequence[int]], act: ActType = "GELU"
+    ) -> None:
+        super().__init__()
+        self.spatial_dims = spatial_dims
+        self.channels = channels
+        self.spectral = SpectralConv(spatial_dims, channels, channels, modes)
+        self.pointwise = Conv[Conv.CONV, spatial_dims](channels, channels, kernel_size=1)
+        self.act = get_act_layer(act) if act is not None else nn.Identity()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """
+        Args:
+            x: (B, channels, *S).
+
+        Returns:
+            (B, channels, *S).
+        """
+        _check_field(x, self.spatial_dims, self.channels, "x")
+        return self.act(self.spectral(x) + self.pointwise(x))
+
+
+class FNO(nn.Module):
+    """Fourier neural operator: lift (1x1 conv) -> ``num_layers`` FNO blocks -> projection.
+
+    Args:
+        spatial_dims: 2 or 3.
+        in_channels: input channels.
+        out_channels: output channels.
+        width: channels inside the operator.
+        modes: Fourier modes per axis.
+        num_layers: number of FNO blocks; the last one has no activation (as in Li et al. 2021).
+        act: activation of the blocks and of the projection head.
+        zero_init_output: zero-initialise the final projection so the operator starts as the zero map
+            (used by the residual propagator so that training starts from a stationary path).
+
+    Raises:
+        ValueError: for ``num_layers < 1`` or ``width < 1``.
+    """
+
+    def __init__(
+        self,
+        spatial_dims: int,
+        in_channels: int,
+        out_channels: int,
+        width: int = 20,
+        modes: Union[int, Sequence[int]] = 8,
+        num_layers: int = 4,
+        act: ActType = "GELU",
+        zero_init_output: bool = False,
+    ) -> None:
+        super().__init__()
+        if num_layers < 1:
+            raise ValueError(f"num_layers must be >= 1, got {num_layers}.")
+        if width < 1:
+            raise ValueError(f"width must be >= 1, got {width}.")
+        conv = Conv[Conv.CONV, spatial_dims]
+        self.spatial_dims = spatial_dims
+        self.in_channels = in_channels
+        self.out_channels = out_channels
+        self.lift = conv(in_channels, width, kernel_size=1)
+        self.blocks = nn.Sequential(
+            *[
+                FNOBlock(spatial_dims, width, modes, act=act if i < num_layers - 1 else None)
+                for i in range(num_layers)
+            ]
+        )
+        self.project = nn.Sequential(
+            conv(width, 2 * width, kernel_size=1),
+            get_act_layer(act) if act is not None else nn.Identity(),
+            conv(2 * width, out_channels, kernel_size=1),
+        )
+        if zero_init_output:
+            nn.init.zeros_(self.project[-1].weight)
+            nn.init.zeros_(self.project[-1].bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """
+        Args:
+            x: (B, in_channels, *S), any S.
+
+        Returns:
+            (B, out_channels, *S).
+        """
+        _check_field(x, self.spatial_dims, self.in_channels, "x")
+        return self.project(self.blocks(self.lift(x)))
+
+
+class LatentGeodesicPropagator(nn.Module):
+    """The NeurEPDiff propagator ``G``: ``z_{t+1} = z_t + dt G(z_t)`` (or ``G(z_t)``), applied T times.
+
+    EPDiff is autonomous (its right-hand side does not depend on t), so one operator shared
+    over all steps is the right inductive bias. With ``residual=True`` the FNO learns the latent
+    time derivative and a step is an explicit Euler step with ``dt = 1 / T`` (a learned
+    integrator: better conditioned, since a step moves the velocity little, and the same operator
+    serves another T). The output head is zero-initialised, so an untrained propagator returns
+    the stationary path ``z_t = z_0``, the first-order approximation of a geodesic.
+    ``residual=False`` gives the paper's literal form ``z_{t+1} = G(z_t)``.
+
+    Args:
+        spatial_dims: 2 or 3.
+        channels: latent channels C.
+        num_steps: number of steps T; :meth:`forward` returns T + 1 latents.
+        width, modes, num_layers, act: FNO hyper-parameters.
+        residual: learn the time derivative (default) or the map itself.
+
+    Raises:
+        ValueError: for ``num_steps < 1``.
+    """
+
+    def __init__(
+        self,
+        spatial_dims: int,
+        channels: int,
+        num_steps: int = 7,
+        width: int = 20,
+        modes: Union[int, Sequence[int]] = 8,
+        num_layers: int = 4,
+        act: ActType = "GELU",
+        residual: bool = True,
+    ) -> None:
+        super().__init__()
+        if num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {num_steps}.")
+        self.spatial_dims = spatial_dims
+        self.channels = channels
+        self.num_steps = num_steps
+        self.residual = residual
+        self.operator = FNO(
+            spatial_dims, channels, channels, width=width, modes=modes, num_layers=num_layers, act=act,
+            zero_init_output=residual,
+        )
+
+    def step(self, z: torch.Tensor, dt: Optional[float] = None) -> torch.Tensor:
+        """One step ``z_t -> z_{t+1}``; z: (B, C, *s); ``dt`` defaults to ``1 / num_steps``."""
+        if not self.residual:
+            return self.operator(z)
+        return z + (1.0 / self.num_steps if dt is None else dt) * self.operator(z)
+
+    def forward(self, z0: torch.Tensor, num_steps: Union[int, None] = None) -> torch.Tensor:
+        """
+        Args:
+            z0: (B, C, *s) initial latent velocity.
+            num_steps: override of T (default: the constructor's).
+
+        Returns:
+            (B, T+1, C, *s); index 0 is ``z0`` itself.
+
+        Raises:
+            ValueError: on a wrong shape of ``z0`` or ``num_steps < 1``.
+        """
+        _check_field(z0, self.spatial_dims, self.channels, "z0")
+        steps = self.num_steps if num_steps is None else int(num_steps)
+        if steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {num_steps}.")
+        zs = [z0]
+        for _ in range(steps):
+            zs.append(self.step(zs[-1], 1.0 / steps))
+        return torch.stack(zs, dim=1)
+
