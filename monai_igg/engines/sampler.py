@@ -1,0 +1,412 @@
+"""The IGG sampler (paper Alg. 2): noise -> denoised latent geodesic -> velocities -> flow -> deformed template.
+
+Every generated frame is ``template o phi_t^-1`` for a flow ``phi_t`` integrated from decoded velocities,
+so topology is preserved wherever the Jacobian determinant stays positive; the DetJac maps and the
+fraction of folded voxels are returned with every sample. :meth:`IGGSampler.confidence` streams many
+samples through Welford's algorithm to give pixel-wise mean, std and the band ``mean -/+ 2 std``
+without keeping the samples.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tqdm.auto import tqdm
+
+from monai_igg.geodesic import integrate, jacobian_determinant, warp
+from monai_igg.networks.ema import ExponentialMovingAverage
+from monai_igg.networks.guidance import (
+    build_scheduler,
+    check_guidance_scales,
+    guided_noise,
+    set_inference_timesteps,
+)
+from monai_igg.networks.text import TextEmbedding, TextEncoder
+
+__all__ = ["IGGSampler", "IGGSample", "ConfidenceBand", "RunningMoments"]
+
+
+@dataclass
+class IGGSample:
+    """Samples of :meth:`IGGSampler.sample` (N = number of templates x ``num_samples``, pair-major).
+
+    Attributes:
+        images: ``(N, T+1, C, *S)``, ``template o phi_t^-1``; frame 0 is the template itself.
+        velocities: ``(N, T+1, D, *S)`` decoded velocities.
+        phi, phi_inv: ``(N, T+1, D, *S)`` displacements of ``phi_t`` and ``phi_t^-1`` (index 0 zero).
+        detjac: ``(N, T+1, 1, *S)`` Jacobian determinant of ``phi_t`` (volume change of template
+            structures: > 1 expansion, < 1 shrinkage, <= 0 folding).
+        folding_fraction: ``(N,)`` fraction of voxels over all frames with ``detjac <= 0``.
+        latents: ``(N, T+1, C_latent, *s)`` the sampled (de-normalised) latent geodesics.
+        template_index: ``(N,)`` index of the template / text pair each sample belongs to.
+    """
+
+    images: torch.Tensor
+    velocities: torch.Tensor
+    phi: torch.Tensor
+    phi_inv: torch.Tensor
+    detjac: torch.Tensor
+    folding_fraction: torch.Tensor
+    latents: torch.Tensor
+    template_index: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.images.shape[0])
+
+    def __getitem__(self, index: Any) -> IGGSample:
+        """Rows ``index`` (int, slice, index tensor) as a new :class:`IGGSample`."""
+        if isinstance(index, int):
+            index = slice(index, index + 1 if index != -1 else None)
+        return IGGSample(**{f: getattr(self, f)[index] for f in self.__dataclass_fields__})
+
+
+@dataclass
+class ConfidenceBand:
+    """Pixel-wise statistics over samples (paper: 1000 samples, band = mean -/+ 2 std).
+
+    Attributes:
+        mean, std, lower, upper: ``(T+1, C, *S)``; ``std`` is the unbiased sample std.
+        detjac_mean: ``(T+1, 1, *S)`` mean Jacobian determinant over samples.
+        folding_fraction: mean over samples of the per-sample folded-voxel fraction.
+        num_samples: number of samples used.
+    """
+
+    mean: torch.Tensor
+    std: torch.Tensor
+    lower: torch.Tensor
+    upper: torch.Tensor
+    detjac_mean: torch.Tensor
+    folding_fraction: float
+    num_samples: int
+
+
+class RunningMoments:
+    """Streaming mean / variance over a batch axis (Welford, merged batch-wise by Chan's rule).
+
+    Accumulates in float64 so that 1000+ samples do not lose precision; memory is constant in the
+    number of samples.
+    """
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.mean: torch.Tensor | None = None
+        self.m2: torch.Tensor | None = None
+
+    def update(self, batch: torch.Tensor) -> None:
+        """Add samples ``(n, *shape)``."""
+        x = batch.detach().to(torch.float64)
+        n_b = x.shape[0]
+        if n_b == 0:
+            return
+        mean_b = x.mean(0)
+        m2_b = ((x - mean_b) ** 2).sum(0)
+        if self.mean is None or self.m2 is None:
+            self.count, self.mean, self.m2 = n_b, mean_b, m2_b
+            return
+        total = self.count + n_b
+        delta = mean_b - self.mean
+        self.mean = self.mean + delta * (n_b / total)
+        self.m2 = self.m2 + m2_b + delta**2 * (self.count * n_b / total)
+        self.count = total
+
+    def variance(self, unbiased: bool = True) -> torch.Tensor:
+        if self.mean is None or self.m2 is None:
+            raise ValueError("no samples were added.")
+        denom = self.count - 1 if unbiased and self.count > 1 else self.count
+        return self.m2 / denom
+
+
+class IGGSampler:
+    """Sample image sequences by deforming a template along sampled latent geodesics.
+
+    Args:
+        autoencoder: the trained NeurEPDiff autoencoder (``decode``, ``latent_shape``, ``num_steps``).
+        diffusion: the trained :class:`~monai_igg.networks.diffusion.LatentGeodesicDiffusion`, or its
+            :class:`~monai_igg.networks.ema.ExponentialMovingAverage` (the averaged weights are used).
+        text_encoder: a :class:`~monai_igg.networks.text.TextEncoder`; ``None`` allows only the null text.
+        scheduler: a MONAI scheduler; default a ``DDIMScheduler`` matching the diffusion's training
+            schedule (``num_train_timesteps``, ``schedule``).
+        device: where sampling runs (default: the diffusion network's device).
+        progress: show a tqdm progress bar.
+        eta: DDIM stochasticity (0 = deterministic DDIM given the initial noise).
+        clip_latents: range of the predicted clean latent ``z_0`` at every denoising step, in normalised
+            units: ``"auto"`` (default) = ``clip_margin`` x the diffusion's fitted ``latent_bound``; a
+            float = that bound; ``None`` = no clipping (the scheduler's own setting is kept). Why: with
+            T = 500 the cosine schedule ends at ``alpha_bar ~ 1e-8``, so the first steps divide the noise
+            prediction's error by ``sqrt(alpha_bar) ~ 1e-4`` and unclipped samples explode. The value is
+            written into the scheduler's ``clip_sample`` / ``clip_sample_values``.
+        clip_margin: margin of ``"auto"`` clipping.
+
+    Raises:
+        ValueError: autoencoder and diffusion that do not fit together (latent size, channels, frames),
+            or a scheduler with another number of training timesteps.
+    """
+
+    def __init__(self, autoencoder: torch.nn.Module, diffusion: torch.nn.Module,
+                 text_encoder: TextEncoder | None = None, scheduler: Any = None,
+                 device: torch.device | str | None = None, progress: bool = True, eta: float = 0.0,
+                 clip_latents: float | str | None = "auto", clip_margin: float = 1.25) -> None:
+        if isinstance(diffusion, ExponentialMovingAverage):
+            diffusion = diffusion.module
+        self.diffusion = diffusion
+        self.autoencoder = autoencoder
+        self.text_encoder = text_encoder
+        if device is None:
+            device = next(diffusion.parameters()).device
+        self.device = torch.device(device)
+        self.progress = progress
+        self.eta = float(eta)
+        if scheduler is None:
+            scheduler = build_scheduler("ddim", diffusion.num_train_timesteps, diffusion.schedule)
+        if int(scheduler.num_train_timesteps) != int(diffusion.num_train_timesteps):
+            raise ValueError(
+                f"scheduler has num_train_timesteps={scheduler.num_train_timesteps}, the diffusion model was "
+                f"trained with {diffusion.num_train_timesteps}."
+            )
+        self.scheduler = scheduler
+        self.clip_bound = self._clip_bound(clip_latents, clip_margin)
+        if self.clip_bound is not None:
+            scheduler.clip_sample = True
+            scheduler.clip_sample_values = [-self.clip_bound, self.clip_bound]
+        expected = (diffusion.latent_channels, *diffusion.latent_shape)
+        got = tuple(autoencoder.latent_shape(diffusion.image_shape))
+        if got != expected:
+            raise ValueError(
+                f"autoencoder gives latents {got} for images {diffusion.image_shape}, the diffusion model "
+                f"expects {expected}."
+            )
+        if int(autoencoder.num_steps) + 1 != diffusion.num_frames:
+            raise ValueError(
+                f"autoencoder has num_steps={autoencoder.num_steps} (T+1={autoencoder.num_steps + 1} frames), "
+                f"the diffusion model expects {diffusion.num_frames} frames."
+            )
+        if text_encoder is not None and text_encoder.embedding_dim != diffusion.text_embed_dim:
+            raise ValueError(
+                f"text_encoder has embedding_dim={text_encoder.embedding_dim}, the diffusion model expects "
+                f"{diffusion.text_embed_dim}."
+            )
+
+    def _clip_bound(self, clip_latents: float | str | None, clip_margin: float) -> float | None:
+        if clip_latents is None:
+            return None
+        if isinstance(clip_latents, str):
+            if clip_latents != "auto":
+                raise ValueError(f"clip_latents must be 'auto', a positive float or None, got {clip_latents!r}.")
+            bound = float(getattr(self.diffusion, "latent_bound", torch.zeros(())))
+            if bound <= 0:
+                warnings.warn("the diffusion model's normalisation is not fitted: predicted latents are not clipped.",
+                              stacklevel=3)
+                return None
+            return clip_margin * bound
+        if not float(clip_latents) > 0:
+            raise ValueError(f"clip_latents must be 'auto', a positive float or None, got {clip_latents!r}.")
+        return float(clip_latents)
+
+    # ------------------------------------------------------------------ inputs
+    def _templates(self, template: torch.Tensor) -> torch.Tensor:
+        if not isinstance(template, torch.Tensor):
+            raise ValueError(f"template must be a tensor, got {type(template).__name__}.")
+        t = template.as_tensor() if hasattr(template, "as_tensor") else template
+        m = self.diffusion
+        if t.ndim == m.spatial_dims + 1:
+            t = t[None]
+        if t.ndim != m.spatial_dims + 2 or tuple(t.shape[1:]) != (m.image_channels, *m.image_shape):
+            raise ValueError(
+                f"template must be (C, *S) or (M, C, *S) with C={m.image_channels}, S={m.image_shape} — the size "
+                f"the model was trained for — got shape {tuple(template.shape)}."
+            )
+        return t.to(self.device, torch.float32)
+
+    def _texts(self, texts: Any, num_templates: int) -> TextEmbedding:
+        m = self.diffusion
+        if isinstance(texts, TextEmbedding):
+            emb = texts
+        else:
+            if texts is None:
+                texts = [""] * num_templates
+            elif isinstance(texts, str):
+                texts = [texts] * num_templates  # one instruction for every template
+            texts = list(texts)
+            if any(not isinstance(t, str) for t in texts):
+                raise ValueError("texts must be a str, a sequence of str, a TextEmbedding or None.")
+            if self.text_encoder is None:
+                if any(t.strip() for t in texts):
+                    raise ValueError("texts given but the sampler has no text_encoder; pass text_encoder=.")
+                emb = TextEmbedding.null(len(texts), m.text_embed_dim)
+            else:
+                emb = self.text_encoder.encode(texts)
+        if emb.batch_size != num_templates:
+            raise ValueError(
+                f"got {num_templates} template(s) but {emb.batch_size} text(s); pass one text per template "
+                f"(or a single str for all)."
+            )
+        return emb.to(self.device)
+
+    def _covariates(self, covariates: Any, num_templates: int) -> torch.Tensor | None:
+        emb = self.diffusion.covariate_embedding
+        if emb is None:
+            if covariates is not None:
+                raise ValueError("covariates given but the diffusion model has no covariate tokens.")
+            return None
+        return emb.to_tensor(covariates, num_templates, device=self.device)
+
+    # ------------------------------------------------------------------ core
+    @torch.no_grad()
+    def _denoise(self, cond: torch.Tensor, context: torch.Tensor, image_scale: float, text_scale: float,
+                 num_inference_steps: int | None, generator: torch.Generator | None, desc: str,
+                 progress: bool) -> torch.Tensor:
+        m = self.diffusion
+        n = cond.shape[0]
+        z = torch.randn((n, *m.latent_geodesic_shape), generator=generator, device=self.device)
+        timesteps = set_inference_timesteps(self.scheduler, num_inference_steps, device=self.device)
+        null_cond, null_ctx = m.null_template_condition(n), m.null_context(n)
+        takes_eta = "eta" in inspect.signature(self.scheduler.step).parameters
+        for t in tqdm(timesteps, desc=desc, disable=not progress, leave=False):
+            eps = guided_noise(m, z, t, cond, context, image_scale, text_scale, null_cond, null_ctx)
+            if takes_eta:
+                z, _ = self.scheduler.step(eps, int(t), z, eta=self.eta, generator=generator)
+            else:
+                z, _ = self.scheduler.step(eps, int(t), z, generator=generator)
+        return m.denormalize(z)
+
+    @torch.no_grad()
+    def _realise(self, templates: torch.Tensor, latents: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Decode latents, integrate the flow, deform the templates and measure the Jacobians."""
+        v = self.autoencoder.decode(latents)
+        phi, phi_inv = integrate(v)
+        n, f = phi.shape[:2]
+        flat = lambda x: x.reshape(n * f, *x.shape[2:])  # noqa: E731
+        src = templates.to(v.dtype)[:, None].expand(n, f, *templates.shape[1:])
+        images = warp(flat(src), flat(phi_inv)).reshape(n, f, *templates.shape[1:])
+        # phi_0 = id: frame 0 is the template exactly, not an interpolated copy of it
+        images[:, 0] = templates.to(images.dtype)
+        detjac = jacobian_determinant(flat(phi)).reshape(n, f, 1, *phi.shape[3:])
+        folding = (detjac <= 0).flatten(1).to(torch.float32).mean(1)
+        return {"images": images, "velocities": v, "phi": phi, "phi_inv": phi_inv, "detjac": detjac,
+                "folding_fraction": folding, "latents": latents}
+
+    def _prepare(self, template: torch.Tensor, texts: Any, covariates: Any, image_scale: float,
+                 text_scale: float, num_samples: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        check_guidance_scales(image_scale, text_scale)
+        if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
+            raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}.")
+        templates = self._templates(template)
+        m = templates.shape[0]
+        emb = self._texts(texts, m)
+        cov = self._covariates(covariates, m)
+        self.diffusion.eval()
+        self.autoencoder.eval()
+        cond = self.diffusion.template_condition(templates)
+        context = self.diffusion.text_context(emb, cov, m)
+        return templates, cond, context
+
+    @torch.no_grad()
+    def sample(
+        self,
+        template: torch.Tensor,
+        texts: str | Sequence[str] | TextEmbedding | None = None,
+        covariates: Any = None,
+        num_samples: int = 8,
+        image_scale: float = 1.0,
+        text_scale: float = 1.0,
+        num_inference_steps: int | None = 50,
+        generator: torch.Generator | None = None,
+        batch_size: int | None = None,
+    ) -> IGGSample:
+        """Draw ``num_samples`` sequences per template / text pair.
+
+        Args:
+            template: ``(C, *S)`` or ``(M, C, *S)`` (a MONAI ``MetaTensor`` is fine).
+            texts: one instruction per template (a single str applies to all; ``None`` / ``""`` is the
+                null text), or a precomputed :class:`TextEmbedding` of M texts.
+            covariates: per template, any form accepted by ``CovariateEmbedding.to_tensor`` with B = M.
+            num_samples: samples per pair.
+            image_scale, text_scale: dual-guidance scales ``s_I, s_T >= 0`` (1, 1 = plain conditional).
+            num_inference_steps: denoising steps (``None``: all training steps; DDPM needs all).
+            generator: RNG on the sampling device for reproducible samples.
+            batch_size: samples denoised together (default ``min(N, 32)``).
+
+        Returns:
+            :class:`IGGSample` with N = M * num_samples rows, pair-major.
+
+        Raises:
+            ValueError: a template size the model was not trained for, a number of texts that differs
+                from the number of templates, negative guidance scales, ``num_samples < 1``.
+        """
+        templates, cond, context = self._prepare(template, texts, covariates, image_scale, text_scale,
+                                                 num_samples)
+        m = templates.shape[0]
+        total = m * num_samples
+        bs = min(total, 32) if batch_size is None else int(batch_size)
+        if bs < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}.")
+        pair = torch.arange(m, device=self.device).repeat_interleave(num_samples)
+        parts: list[dict[str, torch.Tensor]] = []
+        chunks = math.ceil(total / bs)
+        for k, start in enumerate(range(0, total, bs)):
+            idx = pair[start : start + bs]
+            z = self._denoise(cond[idx], context[idx], image_scale, text_scale, num_inference_steps, generator,
+                              f"IGG sampling {k + 1}/{chunks}", self.progress)
+            parts.append(self._realise(templates[idx], z))
+        out = {key: torch.cat([p[key] for p in parts]) for key in parts[0]}
+        return IGGSample(template_index=pair, **out)
+
+    @torch.no_grad()
+    def confidence(
+        self,
+        template: torch.Tensor,
+        texts: str | Sequence[str] | TextEmbedding | None = None,
+        covariates: Any = None,
+        num_samples: int = 1000,
+        batch_size: int = 50,
+        image_scale: float = 1.0,
+        text_scale: float = 1.0,
+        num_inference_steps: int | None = 50,
+        generator: torch.Generator | None = None,
+    ) -> ConfidenceBand:
+        """Pixel-wise mean, std and 95 % band (mean -/+ 2 std) over ``num_samples`` sequences of one
+        template / text pair, streamed (memory independent of ``num_samples``).
+
+        Args:
+            template: ``(C, *S)`` or ``(1, C, *S)``.
+            texts: one instruction (str, a one-element list, a TextEmbedding of one text, or ``None``).
+            covariates: of that one subject.
+            num_samples: number of samples (paper: 1000).
+            batch_size: samples generated at once.
+            image_scale, text_scale, num_inference_steps, generator: as in :meth:`sample`.
+
+        Returns:
+            :class:`ConfidenceBand` with ``(T+1, C, *S)`` maps.
+
+        Raises:
+            ValueError: more than one template, or the errors of :meth:`sample`.
+        """
+        templates, cond, context = self._prepare(template, texts, covariates, image_scale, text_scale,
+                                                 num_samples)
+        if templates.shape[0] != 1:
+            raise ValueError(f"confidence takes one template, got shape {tuple(template.shape)}.")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}.")
+        images, detjac = RunningMoments(), RunningMoments()
+        folded = 0.0
+        starts = range(0, num_samples, batch_size)
+        for start in tqdm(starts, desc="IGG confidence", disable=not self.progress):
+            n = min(batch_size, num_samples - start)
+            z = self._denoise(cond.expand(n, *cond.shape[1:]), context.expand(n, *context.shape[1:]),
+                              image_scale, text_scale, num_inference_steps, generator, "", False)
+            res = self._realise(templates.expand(n, *templates.shape[1:]), z)
+            images.update(res["images"])
+            detjac.update(res["detjac"])
+            folded += float(res["folding_fraction"].sum())
+        assert images.mean is not None and detjac.mean is not None
+        mean = images.mean.to(torch.float32)
+        std = images.variance().sqrt().to(torch.float32)
+        return ConfidenceBand(mean=mean, std=std, lower=mean - 2 * std, upper=mean + 2 * std,
+                              detjac_mean=detjac.mean.to(torch.float32), folding_fraction=folded / num_samples,
+                              num_samples=num_samples)

@@ -1,0 +1,484 @@
+"""Latent geodesic diffusion network (IGG stage 2) around MONAI's ``DiffusionModelUNet``.
+
+The data of stage 2 is a latent geodesic ``z = (z_0 ... z_T)`` of shape ``(B, T+1, C, *s)`` produced by
+the frozen NeurEPDiff autoencoder. :class:`LatentGeodesicDiffusion` predicts the noise ``eps`` added to a
+(normalised) latent geodesic, conditioned on
+
+- the **template**: its spatial gradient ``grad s`` (``monai_igg.geodesic.spatial_gradient``, periodic
+  central differences), area-downsampled to the latent size and concatenated as input channels;
+- the **text** and the numeric **covariates**: tokens for the UNet's cross-attention (text tokens or
+  the pooled text vector, projected to ``cross_attention_dim``, followed by one token per covariate).
+
+Both conditions have learned null embeddings (a tensor the size of the template condition; a set of
+text tokens plus one missing-value token per covariate). During training (``model.train()``) each
+condition is replaced by its null embedding independently with probability ``template_drop_prob`` /
+``text_drop_prob`` — the classifier-free-guidance training of the paper; the text condition covers
+the covariate tokens too. An empty text is the null text.
+
+Layout of the UNet input:
+
+- ``spatial_dims=2`` (images ``(H, W)``, latents ``(h, w)``): a 3D UNet runs over ``(frames, h, w)``
+  with ``C + G`` channels (``G = image_channels * 2`` template-gradient channels, broadcast over
+  frames). Each UNet level halves every axis, so frames and the latent axes are zero-padded to a
+  multiple of ``2 ** (len(channels) - 1)`` and the prediction is cropped back; the loss only sees real
+  frames. ``fold_frames=True`` instead folds frames into channels and runs a 2D UNet.
+- ``spatial_dims=3`` (volumes): frames fold into channels (``(T+1) * C + G`` in, ``(T+1) * C`` out) and
+  a 3D UNet runs over ``(d, h, w)`` (MONAI has no 4D UNet).
+
+Latents are normalised per channel by a shift and scale fitted on the training latents
+(:meth:`LatentGeodesicDiffusion.fit_normalization`); they are buffers, saved in the state dict, with
+``latent_bound`` = max |normalised training latent|, the range the sampler clips predicted ``z_0`` to.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from monai.networks.nets import DiffusionModelUNet
+from torch import nn
+
+from monai_igg.geodesic import spatial_gradient
+from monai_igg.networks.text import CovariateEmbedding, CovariateSpec, TextEmbedding
+
+__all__ = ["LatentGeodesicDiffusion", "template_gradient"]
+
+
+def _spec_dict(spec: CovariateSpec | dict) -> dict[str, Any]:
+    s = CovariateSpec.from_any(spec)
+    return {"name": s.name, "kind": s.kind, "center": float(s.center), "scale": float(s.scale),
+            "categories": list(s.categories), "aliases": list(s.aliases)}
+
+
+def template_gradient(template: torch.Tensor, latent_shape: Sequence[int]) -> torch.Tensor:
+    """Down-sampled template gradient, the image condition of IGG.
+
+    Args:
+        template: ``(B, C, *S)`` images.
+        latent_shape: target spatial size ``s`` (len = len(S)).
+
+    Returns:
+        ``(B, C * D, *s)``: channel ``c * D + d`` is ``d/dx_d`` of channel ``c``, area-averaged onto ``s``.
+    """
+    b, c = template.shape[:2]
+    d = template.ndim - 2
+    g = spatial_gradient(template)  # (B, C, D, *S)
+    g = g.reshape(b, c * d, *template.shape[2:])
+    if tuple(g.shape[2:]) != tuple(latent_shape):
+        # "area" = adaptive average pooling: the mean gradient over each latent cell
+        g = F.interpolate(g, size=tuple(int(x) for x in latent_shape), mode="area")
+    return g
+
+
+class LatentGeodesicDiffusion(nn.Module):
+    """Noise predictor over latent geodesics with template (concat) and text/covariate (cross-attention)
+    conditions, learned null embeddings and stored latent normalisation.
+
+    Args:
+        spatial_dims: 2 or 3, the dimension of the images (and latents).
+        latent_channels: C of the latent geodesic ``(B, T+1, C, *s)``.
+        num_frames: T+1.
+        latent_shape: ``s``, the latent spatial size the model is trained for.
+        image_shape: ``S``, the template size the model is trained for (templates of another size are
+            refused: the null template embedding and the learned velocity statistics are tied to it).
+        image_channels: channels of the template image.
+        text_embed_dim: E of the text encoder's embeddings.
+        cross_attention_dim: token dimension seen by the UNet's cross-attention.
+        max_text_tokens: ``None`` uses the pooled text vector as a single token; an int uses the text
+            tokens, truncated / padded to that many (padded positions get a learned pad token, because
+            MONAI's cross-attention has no key mask).
+        covariates: ``None`` (no covariate tokens) or the covariate specs (see :class:`CovariateSpec`).
+        covariate_frequencies: Fourier frequencies per continuous covariate.
+        channels, attention_levels, num_res_blocks, num_head_channels, norm_num_groups,
+            transformer_num_layers, resblock_updown: passed to ``DiffusionModelUNet``.
+        fold_frames: fold frames into channels (forced for ``spatial_dims=3``; default False for 2D).
+        template_drop_prob: probability of replacing the template condition by its null in training.
+        text_drop_prob: probability of replacing the text (+ covariate) condition by its null.
+        num_train_timesteps, schedule: the noise schedule the model is trained with (kept so that the
+            sampler can build a matching scheduler).
+
+    Raises:
+        ValueError: inconsistent sizes or probabilities outside [0, 1].
+    """
+
+    def __init__(
+        self,
+        spatial_dims: int,
+        latent_channels: int,
+        num_frames: int,
+        latent_shape: Sequence[int],
+        image_shape: Sequence[int],
+        image_channels: int = 1,
+        text_embed_dim: int = 384,
+        cross_attention_dim: int = 64,
+        max_text_tokens: int | None = None,
+        covariates: Sequence[CovariateSpec | dict] | None = None,
+        covariate_frequencies: int = 6,
+        channels: Sequence[int] = (32, 64, 64),
+        attention_levels: Sequence[bool] = (False, True, True),
+        num_res_blocks: int | Sequence[int] = 1,
+        num_head_channels: int | Sequence[int] = 16,
+        norm_num_groups: int = 16,
+        transformer_num_layers: int = 1,
+        resblock_updown: bool = False,
+        fold_frames: bool | None = None,
+        template_drop_prob: float = 0.1,
+        text_drop_prob: float = 0.1,
+        num_train_timesteps: int = 500,
+        schedule: str = "cosine",
+    ) -> None:
+        super().__init__()
+        if spatial_dims not in (2, 3):
+            raise ValueError(f"spatial_dims must be 2 or 3, got {spatial_dims}.")
+        latent_shape = tuple(int(x) for x in latent_shape)
+        image_shape = tuple(int(x) for x in image_shape)
+        if len(latent_shape) != spatial_dims or len(image_shape) != spatial_dims:
+            raise ValueError(
+                f"latent_shape {latent_shape} and image_shape {image_shape} must have "
+                f"spatial_dims={spatial_dims} entries."
+            )
+        if any(i < l for i, l in zip(image_shape, latent_shape)):
+            raise ValueError(f"image_shape {image_shape} must not be smaller than latent_shape {latent_shape}.")
+        if latent_channels < 1 or num_frames < 2 or image_channels < 1:
+            raise ValueError(
+                f"latent_channels >= 1, num_frames >= 2 and image_channels >= 1 required, got "
+                f"{latent_channels}, {num_frames}, {image_channels}."
+            )
+        for name, p in (("template_drop_prob", template_drop_prob), ("text_drop_prob", text_drop_prob)):
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {p}.")
+        if max_text_tokens is not None and max_text_tokens < 1:
+            raise ValueError(f"max_text_tokens must be None or >= 1, got {max_text_tokens}.")
+        if fold_frames is None:
+            fold_frames = spatial_dims == 3
+        if spatial_dims == 3 and not fold_frames:
+            raise ValueError("spatial_dims=3 needs fold_frames=True (MONAI has no 4D UNet).")
+
+        # constructor arguments in plain Python types, saved beside the weights (weights_only loading)
+        self.config: dict[str, Any] = {
+            "spatial_dims": spatial_dims, "latent_channels": int(latent_channels), "num_frames": int(num_frames),
+            "latent_shape": list(latent_shape), "image_shape": list(image_shape),
+            "image_channels": int(image_channels), "text_embed_dim": int(text_embed_dim),
+            "cross_attention_dim": int(cross_attention_dim), "max_text_tokens": max_text_tokens,
+            "covariates": None if covariates is None else [_spec_dict(c) for c in covariates],
+            "covariate_frequencies": int(covariate_frequencies), "channels": [int(c) for c in channels],
+            "attention_levels": [bool(a) for a in attention_levels],
+            "num_res_blocks": num_res_blocks if isinstance(num_res_blocks, int) else list(num_res_blocks),
+            "num_head_channels": num_head_channels if isinstance(num_head_channels, int) else list(num_head_channels),
+            "norm_num_groups": int(norm_num_groups), "transformer_num_layers": int(transformer_num_layers),
+            "resblock_updown": bool(resblock_updown), "fold_frames": bool(fold_frames),
+            "template_drop_prob": float(template_drop_prob), "text_drop_prob": float(text_drop_prob),
+            "num_train_timesteps": int(num_train_timesteps), "schedule": str(schedule),
+        }
+        self.spatial_dims = spatial_dims
+        self.latent_channels = int(latent_channels)
+        self.num_frames = int(num_frames)
+        self.latent_shape = latent_shape
+        self.image_shape = image_shape
+        self.image_channels = int(image_channels)
+        self.text_embed_dim = int(text_embed_dim)
+        self.cross_attention_dim = int(cross_attention_dim)
+        self.max_text_tokens = max_text_tokens
+        self.fold_frames = bool(fold_frames)
+        self.template_drop_prob = float(template_drop_prob)
+        self.text_drop_prob = float(text_drop_prob)
+        self.num_train_timesteps = int(num_train_timesteps)
+        self.schedule = str(schedule)
+        self.template_channels = self.image_channels * spatial_dims
+        self.pad_multiple = 2 ** (len(channels) - 1)
+
+        c, g, f = self.latent_channels, self.template_channels, self.num_frames
+        if self.fold_frames:
+            unet_dims, in_ch, out_ch = spatial_dims, f * c + g, f * c
+        else:
+            unet_dims, in_ch, out_ch = 3, c + g, c
+        self.unet = DiffusionModelUNet(
+            spatial_dims=unet_dims,
+            in_channels=in_ch,
+            out_channels=out_ch,
+            num_res_blocks=num_res_blocks,
+            channels=tuple(channels),
+            attention_levels=tuple(attention_levels),
+            norm_num_groups=norm_num_groups,
+            num_head_channels=num_head_channels,
+            with_conditioning=True,
+            cross_attention_dim=self.cross_attention_dim,
+            transformer_num_layers=transformer_num_layers,
+            resblock_updown=resblock_updown,
+        )
+
+        # text: projection to the cross-attention width, learned pad and null tokens
+        self.num_text_tokens = 1 if max_text_tokens is None else int(max_text_tokens)
+        self.text_proj = nn.Linear(self.text_embed_dim, self.cross_attention_dim)
+        self.text_pad = nn.Parameter(torch.randn(self.cross_attention_dim) * 0.02)
+        self.null_text = nn.Parameter(torch.randn(self.num_text_tokens, self.cross_attention_dim) * 0.02)
+        self.covariate_embedding = (
+            CovariateEmbedding(covariates, self.cross_attention_dim, num_frequencies=covariate_frequencies)
+            if covariates is not None and len(covariates) > 0
+            else None
+        )
+        # template: a learned "no template" condition of the template-gradient's shape
+        self.null_template = nn.Parameter(torch.zeros(g, *latent_shape))
+
+        # normalisation buffers (identity until fitted), saved with the weights
+        self.register_buffer("latent_shift", torch.zeros(c))
+        self.register_buffer("latent_scale", torch.ones(c))
+        self.register_buffer("template_scale", torch.ones(()))
+        self.register_buffer("normalization_fitted", torch.zeros((), dtype=torch.bool))
+        # max |normalised training latent|: the sampler clips predicted z_0 to (a margin of) this range
+        self.register_buffer("latent_bound", torch.zeros(()))
+
+    # ------------------------------------------------------------------ configuration
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> LatentGeodesicDiffusion:
+        """Rebuild a model from :attr:`config` (stored beside the weights in a checkpoint)."""
+        return cls(**dict(config))
+
+    @property
+    def num_context_tokens(self) -> int:
+        k = self.covariate_embedding.num_tokens if self.covariate_embedding is not None else 0
+        return self.num_text_tokens + k
+
+    @property
+    def latent_geodesic_shape(self) -> tuple[int, ...]:
+        """``(T+1, C, *s)`` of one latent geodesic."""
+        return (self.num_frames, self.latent_channels, *self.latent_shape)
+
+    # ------------------------------------------------------------------ normalisation
+    @torch.no_grad()
+    def fit_normalization(self, latents: torch.Tensor, templates: torch.Tensor | None = None,
+                          eps: float = 1e-6) -> None:
+        """Fit the per-channel latent shift/scale (and the template-gradient scale).
+
+        Args:
+            latents: training latent geodesics ``(N, T+1, C, *s)`` (un-normalised).
+            templates: optional training templates ``(N, image_channels, *S)``; their gradient's std
+                becomes the template-condition scale.
+            eps: floor of the scales.
+
+        Raises:
+            ValueError: shapes that do not match the model.
+        """
+        self._check_latents(latents, "latents")
+        dims = [0, 1] + list(range(3, latents.ndim))
+        self.latent_shift.copy_(latents.mean(dim=dims).to(self.latent_shift))
+        self.latent_scale.copy_(latents.std(dim=dims).clamp_min(eps).to(self.latent_scale))
+        self.latent_bound.copy_(self.normalize(latents.to(self.latent_shift)).abs().max())
+        if templates is not None:
+            self._check_template(templates)
+            g = template_gradient(templates.to(self.null_template), self.latent_shape)
+            self.template_scale.copy_(g.std().clamp_min(eps))
+        self.normalization_fitted.fill_(True)
+
+    def _stat_shape(self, x: torch.Tensor) -> tuple[int, ...]:
+        return (1, 1, self.latent_channels) + (1,) * (x.ndim - 3)
+
+    def normalize(self, z: torch.Tensor) -> torch.Tensor:
+        """``(z - shift) / scale`` per channel; ``z`` is ``(B, T+1, C, *s)``."""
+        return (z - self.latent_shift.view(self._stat_shape(z))) / self.latent_scale.view(self._stat_shape(z))
+
+    def denormalize(self, z: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`normalize`."""
+        return z * self.latent_scale.view(self._stat_shape(z)) + self.latent_shift.view(self._stat_shape(z))
+
+    # ------------------------------------------------------------------ checks
+    def _check_latents(self, x: torch.Tensor, name: str = "x") -> None:
+        if x.ndim != 3 + self.spatial_dims or tuple(x.shape[1:]) != self.latent_geodesic_shape:
+            raise ValueError(
+                f"{name} must be (B, T+1, C, *s) = (B, {', '.join(map(str, self.latent_geodesic_shape))}), "
+                f"got shape {tuple(x.shape)}."
+            )
+
+    def _check_template(self, template: torch.Tensor) -> None:
+        expected = (self.image_channels, *self.image_shape)
+        if template.ndim != 2 + self.spatial_dims or tuple(template.shape[1:]) != expected:
+            raise ValueError(
+                f"template must be (B, {', '.join(map(str, expected))}) — the size this model was trained for — "
+                f"got shape {tuple(template.shape)}."
+            )
+
+    # ------------------------------------------------------------------ conditions
+    def draw_dropout(self, batch_size: int, device: Any = None,
+                     generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Independent Bernoulli masks ``(B,)``: (drop template, drop text) with the configured rates."""
+        u = torch.rand(2, batch_size, generator=generator, device=device)
+        return u[0] < self.template_drop_prob, u[1] < self.text_drop_prob
+
+    def template_condition(self, template: torch.Tensor) -> torch.Tensor:
+        """``(B, image_channels, *S)`` -> scaled down-sampled gradient ``(B, G, *s)``."""
+        self._check_template(template)
+        g = template_gradient(template.to(self.null_template), self.latent_shape)
+        return g / self.template_scale
+
+    def null_template_condition(self, batch_size: int) -> torch.Tensor:
+        return self.null_template[None].expand(batch_size, *self.null_template.shape)
+
+    def text_context(self, text: TextEmbedding | None, covariates: Any, batch_size: int) -> torch.Tensor:
+        """Text (+ covariate) tokens ``(B, L_ctx, cross_attention_dim)``; null rows use the null tokens."""
+        dtype = self.null_text.dtype
+        if text is None:
+            text_tokens = self.null_text[None].expand(batch_size, -1, -1)
+        else:
+            if text.batch_size != batch_size:
+                raise ValueError(f"text has batch size {text.batch_size}, expected {batch_size}.")
+            if text.embedding_dim != self.text_embed_dim:
+                raise ValueError(
+                    f"text embeddings have dimension {text.embedding_dim}, the model expects {self.text_embed_dim}."
+                )
+            text = text.to(self.null_text.device, dtype)
+            if self.max_text_tokens is None:
+                tok = self.text_proj(text.pooled)[:, None]
+                valid = (~text.is_null)[:, None]
+            else:
+                fitted = text.fit_length(self.max_text_tokens)
+                tok = self.text_proj(fitted.tokens)
+                valid = fitted.mask
+            tok = torch.where(valid[..., None], tok, self.text_pad.expand_as(tok))
+            null = self.null_text[None].expand_as(tok)
+            text_tokens = torch.where(text.is_null[:, None, None], null, tok)
+        if self.covariate_embedding is None:
+            if covariates is not None:
+                raise ValueError("covariates given but the model was built with covariates=None.")
+            return text_tokens
+        cov = self.covariate_embedding(covariates, batch_size)
+        return torch.cat([text_tokens, cov.to(dtype)], dim=1)
+
+    def null_context(self, batch_size: int) -> torch.Tensor:
+        """The null text condition (null text tokens + missing-value covariate tokens)."""
+        ctx = self.null_text[None].expand(batch_size, -1, -1)
+        if self.covariate_embedding is not None:
+            ctx = torch.cat([ctx, self.covariate_embedding.null_tokens(batch_size).to(ctx)], dim=1)
+        return ctx
+
+    def encode_conditions(
+        self,
+        template: torch.Tensor | None = None,
+        text: TextEmbedding | None = None,
+        covariates: Any = None,
+        drop_template: torch.Tensor | None = None,
+        drop_text: torch.Tensor | None = None,
+        batch_size: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both conditions, with null embeddings where missing or dropped.
+
+        In training mode, masks not given are drawn with :meth:`draw_dropout` (classifier-free
+        guidance training); in eval mode nothing is dropped unless asked.
+
+        Args:
+            template: ``(B, image_channels, *S)`` or ``None`` (null template for all rows).
+            text: :class:`TextEmbedding` of B texts or ``None`` (null text for all rows).
+            covariates: see :meth:`CovariateEmbedding.to_tensor`; ``None`` means all missing.
+            drop_template, drop_text: ``(B,)`` bool masks forcing the null embedding.
+            batch_size: B when neither template nor text is given.
+            generator: RNG for the training-mode dropout draw.
+
+        Returns:
+            ``(cond (B, G, *s), context (B, L_ctx, cross_attention_dim))``.
+        """
+        if batch_size is None:
+            if template is not None:
+                batch_size = template.shape[0]
+            elif text is not None:
+                batch_size = text.batch_size
+            else:
+                raise ValueError("batch_size is required when neither template nor text is given.")
+        device = self.null_template.device
+        if self.training and (drop_template is None or drop_text is None):
+            dt, dx = self.draw_dropout(batch_size, device=device, generator=generator)
+            drop_template = dt if drop_template is None else drop_template
+            drop_text = dx if drop_text is None else drop_text
+        null_cond = self.null_template_condition(batch_size)
+        if template is None:
+            cond = null_cond
+        else:
+            if template.shape[0] != batch_size:
+                raise ValueError(f"template has batch size {template.shape[0]}, expected {batch_size}.")
+            cond = self.template_condition(template)
+            if drop_template is not None:
+                m = drop_template.to(device).bool().view(-1, *([1] * (cond.ndim - 1)))
+                cond = torch.where(m, null_cond, cond)
+        context = self.text_context(text, covariates, batch_size)
+        if drop_text is not None:
+            m = drop_text.to(device).bool().view(-1, 1, 1)
+            context = torch.where(m, self.null_context(batch_size), context)
+        return cond, context
+
+    # ------------------------------------------------------------------ the UNet call
+    def _pad(self, x: torch.Tensor, n_axes: int) -> tuple[torch.Tensor, tuple[int, ...]]:
+        """Zero-pad the last ``n_axes`` axes up to a multiple of ``pad_multiple``."""
+        sizes = x.shape[-n_axes:]
+        extra = [(-s) % self.pad_multiple for s in sizes]
+        if not any(extra):
+            return x, tuple(sizes)
+        pads: list[int] = []
+        for e in reversed(extra):
+            pads += [0, e]
+        return F.pad(x, pads), tuple(sizes)
+
+    def denoise(self, x: torch.Tensor, timesteps: torch.Tensor, cond: torch.Tensor,
+                context: torch.Tensor) -> torch.Tensor:
+        """One UNet evaluation on prepared conditions.
+
+        Args:
+            x: noisy normalised latents ``(B, T+1, C, *s)``.
+            timesteps: ``(B,)`` diffusion steps (an int or 0-d tensor is broadcast).
+            cond: ``(B, G, *s)`` template condition.
+            context: ``(B, L_ctx, cross_attention_dim)``.
+
+        Returns:
+            predicted noise ``(B, T+1, C, *s)``.
+        """
+        self._check_latents(x)
+        b, f, c = x.shape[:3]
+        s = x.shape[3:]
+        if tuple(cond.shape) != (b, self.template_channels, *s):
+            raise ValueError(f"cond must be {(b, self.template_channels, *s)}, got shape {tuple(cond.shape)}.")
+        if context.shape[0] != b or context.shape[-1] != self.cross_attention_dim:
+            raise ValueError(
+                f"context must be (B={b}, L, {self.cross_attention_dim}), got shape {tuple(context.shape)}."
+            )
+        timesteps = torch.as_tensor(timesteps, device=x.device)
+        if timesteps.ndim == 0:
+            timesteps = timesteps.expand(b)
+        cond = cond.to(x.dtype)
+        context = context.to(x.dtype)
+        if self.fold_frames:
+            h = torch.cat([x.reshape(b, f * c, *s), cond], dim=1)
+            h, sizes = self._pad(h, self.spatial_dims)
+            out = self.unet(h, timesteps=timesteps, context=context)
+            out = out[(slice(None), slice(None)) + tuple(slice(0, n) for n in sizes)]
+            return out.reshape(b, f, c, *s)
+        # 2D latents: a 3D UNet over (frames, h, w); the template gradient is the same on every frame
+        h = torch.cat([x.transpose(1, 2), cond[:, :, None].expand(-1, -1, f, *s)], dim=1)
+        h, sizes = self._pad(h, 3)
+        out = self.unet(h, timesteps=timesteps, context=context)
+        out = out[(slice(None), slice(None)) + tuple(slice(0, n) for n in sizes)]
+        return out.transpose(1, 2).contiguous()
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        timesteps: torch.Tensor,
+        template: torch.Tensor | None = None,
+        text: TextEmbedding | None = None,
+        covariates: Any = None,
+        drop_template: torch.Tensor | None = None,
+        drop_text: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Predict the noise of ``x`` at ``timesteps`` given raw conditions.
+
+        Args:
+            x: noisy normalised latents ``(B, T+1, C, *s)``.
+            timesteps: ``(B,)``.
+            template, text, covariates, drop_template, drop_text: see :meth:`encode_conditions`.
+
+        Returns:
+            ``(B, T+1, C, *s)``.
+        """
+        cond, context = self.encode_conditions(
+            template, text, covariates, drop_template, drop_text, batch_size=x.shape[0]
+        )
+        return self.denoise(x, timesteps, cond, context)

@@ -1,0 +1,138 @@
+"""LatentGeodesicDiffusion: layouts (2D frames-as-axis, 3D frames-as-channels), conditioning dropout with
+learned null embeddings, empty text, normalisation buffers and bad input."""
+
+import pytest
+import torch
+
+from monai_igg.networks.diffusion import LatentGeodesicDiffusion, template_gradient
+from monai_igg.networks.text import DEFAULT_COVARIATES, TextEmbedding
+
+E = 6
+
+
+def tiny(spatial_dims=2, frames=5, covariates=DEFAULT_COVARIATES, **kw):
+    s = (4,) * spatial_dims
+    big = (16,) * spatial_dims
+    args = dict(text_embed_dim=E, cross_attention_dim=16, covariates=covariates, channels=(8, 16),
+                attention_levels=(False, True), num_head_channels=8, norm_num_groups=8, num_train_timesteps=50)
+    args.update(kw)
+    net = LatentGeodesicDiffusion(spatial_dims, 3, frames, s, big, **args)
+    # MONAI zero-initialises the output convolution; give it weights so outputs depend on the inputs
+    for p in net.unet.parameters():
+        if p.ndim > 1 and bool((p == 0).all()):
+            torch.nn.init.normal_(p, std=0.05)
+    return net
+
+
+def text(b, length=3, null_rows=()):
+    mask = torch.ones(b, length, dtype=torch.bool)
+    mask[0, -1] = False
+    for r in null_rows:
+        mask[r] = False
+    tokens = torch.randn(b, length, E) * mask[..., None]
+    pooled = torch.randn(b, E) * mask.any(1, keepdim=True)
+    return TextEmbedding(tokens, mask, pooled)
+
+
+@pytest.mark.parametrize("spatial_dims,fold", [(2, False), (2, True), (3, True)])
+def test_shapes_and_frame_padding(spatial_dims, fold):
+    net = tiny(spatial_dims, frames=5, fold_frames=fold).eval()
+    b = 2
+    x = torch.randn(b, 5, 3, *net.latent_shape)
+    tmpl = torch.rand(b, 1, *net.image_shape)
+    t = text(b)
+    out = net(x, torch.tensor([3, 40]), tmpl, t, {"age": [70, 80]})
+    assert out.shape == x.shape
+    # the prediction for a sample depends on that sample only (padding / batching do not mix items)
+    out0 = net(x[:1], torch.tensor([3]), tmpl[:1], t[:1], {"age": [70]})
+    assert torch.allclose(out0, out[:1], atol=1e-5)
+    # and it depends on the template condition
+    out1 = net(x[:1], torch.tensor([3]), tmpl[1:], t[:1], {"age": [70]})
+    assert not torch.allclose(out1, out0, atol=1e-5)
+
+
+def test_template_gradient_is_area_downsampled():
+    img = torch.rand(2, 1, 16, 16)
+    g = template_gradient(img, (4, 4))
+    assert g.shape == (2, 2, 4, 4)
+    # periodic central difference along axis 0, averaged over 4x4 cells
+    full = (torch.roll(img, -1, 2) - torch.roll(img, 1, 2)) / 2
+    assert torch.allclose(g[:, 0], full[:, 0].reshape(2, 4, 4, 4, 4).mean((2, 4)), atol=1e-6)
+
+
+def test_conditioning_dropout_rates_and_independence():
+    p_img, p_txt = 0.3, 0.2
+    net = tiny(template_drop_prob=p_img, text_drop_prob=p_txt).train()
+    n = 4000
+    tmpl = torch.rand(n, 1, 16, 16) + 0.1
+    cond, ctx = net.encode_conditions(tmpl, text(n), {"age": torch.full((n,), 75.0)})
+    null_c = net.null_template_condition(n)
+    null_k = net.null_context(n)
+    dropped_img = (cond == null_c).flatten(1).all(1)
+    dropped_txt = (ctx == null_k).flatten(1).all(1)
+    sd = lambda p: 4 * (p * (1 - p) / n) ** 0.5  # noqa: E731
+    assert abs(dropped_img.float().mean() - p_img) < sd(p_img)
+    assert abs(dropped_txt.float().mean() - p_txt) < sd(p_txt)
+    both = (dropped_img & dropped_txt).float().mean()
+    assert abs(both - p_img * p_txt) < sd(p_img * p_txt)
+    # rows that were not dropped carry the real conditions
+    assert torch.allclose(cond[~dropped_img], net.template_condition(tmpl)[~dropped_img])
+    # eval mode: nothing dropped
+    net.eval()
+    cond_e, ctx_e = net.encode_conditions(tmpl[:50], text(50), None)
+    assert not (cond_e == null_c[:50]).flatten(1).all(1).any()
+
+
+def test_null_embeddings_receive_gradients():
+    net = tiny().train()
+    b = 3
+    x = torch.randn(b, 5, 3, 4, 4)
+    drop = torch.ones(b, dtype=torch.bool)
+    out = net(x, torch.tensor([1, 2, 3]), torch.rand(b, 1, 16, 16), text(b), {"age": [60, 70, 80]},
+              drop_template=drop, drop_text=drop)
+    out.square().mean().backward()
+    for p in (net.null_template, net.null_text, net.covariate_embedding.null):
+        assert p.grad is not None and p.grad.abs().sum() > 0
+    # the real-text projection got no gradient: its rows were all replaced by the null text
+    assert net.text_proj.weight.grad is None or net.text_proj.weight.grad.abs().sum() == 0
+
+
+@pytest.mark.parametrize("max_text_tokens", [None, 4])
+def test_empty_text_is_null_text(max_text_tokens):
+    net = tiny(max_text_tokens=max_text_tokens, covariates=None).eval()
+    t = text(3, null_rows=(1,))
+    ctx = net.text_context(t, None, 3)
+    null = net.null_context(3)
+    assert torch.equal(ctx[1], null[1])
+    assert not torch.allclose(ctx[0], null[0]) and not torch.allclose(ctx[2], null[2])
+    assert torch.equal(net.text_context(None, None, 3), null)
+
+
+def test_normalisation_buffers_roundtrip():
+    net = tiny()
+    z = torch.randn(20, 5, 3, 4, 4) * torch.tensor([2.0, 0.5, 3.0]).view(1, 1, 3, 1, 1) + 4.0
+    net.fit_normalization(z, torch.rand(20, 1, 16, 16))
+    zn = net.normalize(z)
+    assert torch.allclose(zn.mean((0, 1, 3, 4)), torch.zeros(3), atol=1e-5)
+    assert torch.allclose(zn.std((0, 1, 3, 4)), torch.ones(3), atol=1e-4)
+    assert torch.allclose(net.denormalize(zn), z, atol=1e-5)
+    sd = net.state_dict()
+    assert {"latent_shift", "latent_scale", "template_scale", "normalization_fitted"} <= set(sd)
+    other = LatentGeodesicDiffusion.from_config(net.config)
+    other.load_state_dict(sd)
+    assert torch.equal(other.latent_scale, net.latent_scale) and bool(other.normalization_fitted)
+
+
+def test_bad_input():
+    net = tiny().eval()
+    x = torch.randn(1, 5, 3, 4, 4)
+    with pytest.raises(ValueError, match="trained for"):
+        net(x, torch.tensor([1]), torch.rand(1, 1, 32, 32))
+    with pytest.raises(ValueError, match="dimension"):
+        net(x, torch.tensor([1]), None, TextEmbedding.null(1, E + 1))
+    with pytest.raises(ValueError, match=r"\(B, T\+1, C, \*s\)"):
+        net(torch.randn(1, 4, 3, 4, 4), torch.tensor([1]))
+    with pytest.raises(ValueError, match="drop_prob"):
+        tiny(text_drop_prob=1.5)
+    with pytest.raises(ValueError, match="fold_frames"):
+        tiny(3, fold_frames=False)
