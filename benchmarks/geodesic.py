@@ -9,6 +9,7 @@ subprocess, so ``ru_maxrss`` is that case's peak; on CUDA ``max_memory_allocated
     python benchmarks/geodesic.py                 # all cases, CPU, float32
     python benchmarks/geodesic.py --cases 2d      # one case
     python benchmarks/geodesic.py --device cuda
+    python benchmarks/geodesic.py --threads 1     # stable figures on a shared / loaded machine
 """
 
 from __future__ import annotations
@@ -44,8 +45,11 @@ def _timeit(fn, device, repeats):
     return best * 1e3
 
 
-def _run_case(name, device_name, repeats, steps, queue):
+def _run_case(name, device_name, repeats, steps, threads, queue):
     import torch
+
+    if threads:
+        torch.set_num_threads(threads)
 
     from monai_igg.geodesic import FluidMetric, integrate, shoot
 
@@ -85,13 +89,14 @@ def main(argv=None):
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args(argv)
     ctx = mp.get_context("spawn")
     results = []
     for name in args.cases:
         q = ctx.Queue()
-        p = ctx.Process(target=_run_case, args=(name, args.device, args.repeats, args.steps, q))
+        p = ctx.Process(target=_run_case, args=(name, args.device, args.repeats, args.steps, args.threads, q))
         p.start()
         res = q.get()
         p.join()

@@ -94,7 +94,8 @@ def test_empty_text_is_null_and_bad_input(parts):
     with pytest.raises(ValueError, match="text_encoder"):
         IGGSampler(ae, net, None, progress=False).sample(blob(), "grows", **kw)
     with pytest.raises(ValueError, match="DDIMScheduler"):
-        IGGSampler(ae, net, te, scheduler=build_scheduler("ddpm", 20), progress=False).sample(blob(), "grows", **kw)
+        ddpm = build_scheduler("ddpm", 20, prediction_type=net.prediction_type)
+        IGGSampler(ae, net, te, scheduler=ddpm, progress=False).sample(blob(), "grows", **kw)
     with pytest.raises(ValueError, match="num_train_timesteps"):
         IGGSampler(ae, net, te, scheduler=build_scheduler("ddim", 30))
 

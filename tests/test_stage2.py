@@ -141,3 +141,45 @@ def test_end_to_end_sampling_is_diffeomorphic(trained):
     assert res.detjac.min() > 0 and res.folding_fraction.max() == 0
     with pytest.raises(ValueError, match="trained for"):
         sampler.sample(torch.rand(1, 1, 64, 64), "stable", num_samples=1, num_inference_steps=2)
+
+
+def test_v_prediction_training_and_scheduler_checks(trained):
+    ds, ae = trained["ds"], trained["ae"]
+    net = LatentGeodesicDiffusion(2, 4, 5, (8, 8), S, text_embed_dim=6, cross_attention_dim=16,
+                                  covariates=DEFAULT_COVARIATES, channels=(16, 16), attention_levels=(False, True),
+                                  num_head_channels=8, norm_num_groups=8, num_train_timesteps=50,
+                                  prediction_type="v_prediction")
+    net.fit_normalization(ds.latents, ds.templates)
+    trainer = build_stage2_trainer(net, DataLoader(ds, batch_size=6, shuffle=False), max_epochs=1, progress=False)
+    seen = {}
+
+    @trainer.on(Events.ITERATION_COMPLETED)
+    def _grab(engine):
+        seen["label"], seen["noisy"] = engine.state.output["label"], engine.state.output["image"]
+
+    trainer.run()
+    # target v = sqrt(a) eps - sqrt(1-a) z0 and input x = sqrt(a) z0 + sqrt(1-a) eps give z0 = c x - s v with
+    # c = sqrt(a), s = sqrt(1-a): per sample, least squares finds (c, s) with c^2 + s^2 = 1 and no residual
+    z0 = net.normalize(ds.latents)
+    assert trainer.noise_scheduler.prediction_type == "v_prediction"
+    for i in range(6):
+        a = torch.stack([seen["noisy"][i].flatten(), -seen["label"][i].flatten()], 1)
+        sol = torch.linalg.lstsq(a, z0[i].flatten()[:, None]).solution.flatten()
+        assert torch.allclose(a @ sol, z0[i].flatten(), atol=1e-3)
+        assert float(sol.square().sum()) == pytest.approx(1.0, abs=1e-3)
+    sampler = IGGSampler(ae, trainer.ema, trained["te"], progress=False)
+    assert sampler.scheduler.prediction_type == "v_prediction"
+    res = sampler.sample(z0.new_zeros(1, 1, *S) + trained["data"][0]["source"], "stable", num_samples=1,
+                         num_inference_steps=3)
+    assert res.detjac.min() > 0
+    from monai_igg.engines.stage2 import Stage2Trainer
+    from monai_igg.networks.guidance import build_scheduler
+
+    with pytest.warns(UserWarning, match="prediction_type"):
+        eps_scheduler = build_scheduler("ddim", 50)
+        assert IGGSampler(ae, net, trained["te"], scheduler=eps_scheduler).scheduler.prediction_type == "v_prediction"
+    with pytest.raises(ValueError, match="prediction_type"):
+        Stage2Trainer("cpu", 1, DataLoader(ds), net, torch.optim.Adam(net.parameters()),
+                      noise_scheduler=build_scheduler("ddpm", 50))
+    with pytest.raises(ValueError, match="prediction_type"):
+        LatentGeodesicDiffusion(2, 4, 5, (8, 8), S, prediction_type="score")

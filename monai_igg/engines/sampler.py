@@ -131,7 +131,8 @@ class IGGSampler:
             :class:`~monai_igg.networks.ema.ExponentialMovingAverage` (the averaged weights are used).
         text_encoder: a :class:`~monai_igg.networks.text.TextEncoder`; ``None`` allows only the null text.
         scheduler: a MONAI scheduler; default a ``DDIMScheduler`` matching the diffusion's training
-            schedule (``num_train_timesteps``, ``schedule``).
+            schedule (``num_train_timesteps``, ``schedule``, ``prediction_type``). A given scheduler's
+            ``prediction_type`` is set to the model's (with a warning when it differed).
         device: where sampling runs (default: the diffusion network's device).
         progress: show a tqdm progress bar.
         eta: DDIM stochasticity (0 = deterministic DDIM given the initial noise).
@@ -163,12 +164,22 @@ class IGGSampler:
         self.progress = progress
         self.eta = float(eta)
         if scheduler is None:
-            scheduler = build_scheduler("ddim", diffusion.num_train_timesteps, diffusion.schedule)
+            scheduler = build_scheduler("ddim", diffusion.num_train_timesteps, diffusion.schedule,
+                                        prediction_type=diffusion.prediction_type)
         if int(scheduler.num_train_timesteps) != int(diffusion.num_train_timesteps):
             raise ValueError(
                 f"scheduler has num_train_timesteps={scheduler.num_train_timesteps}, the diffusion model was "
                 f"trained with {diffusion.num_train_timesteps}."
             )
+        given = getattr(scheduler, "prediction_type", None)
+        if given is not None and str(given) != diffusion.prediction_type:
+            # what the network outputs is a property of the trained model, not a sampling choice: stepping a
+            # v-prediction model as epsilon (or vice versa) would only produce garbage
+            warnings.warn(
+                f"scheduler prediction_type={str(given)!r} replaced by the diffusion model's "
+                f"{diffusion.prediction_type!r}.", stacklevel=2,
+            )
+            scheduler.prediction_type = diffusion.prediction_type
         self.scheduler = scheduler
         self.clip_bound = self._clip_bound(clip_latents, clip_margin)
         if self.clip_bound is not None:

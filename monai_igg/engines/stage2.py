@@ -345,11 +345,12 @@ def _text_for(network: LatentGeodesicDiffusion, text: TextEmbedding | None) -> T
 # the trainer
 # --------------------------------------------------------------------------------------------------
 class Stage2Trainer(SupervisedTrainer):
-    """MONAI ``SupervisedTrainer`` for the latent geodesic diffusion (epsilon prediction, L2 loss).
+    """MONAI ``SupervisedTrainer`` for the latent geodesic diffusion (L2 loss).
 
     One iteration: normalise the batch's latents, draw ``tau ~ U{0..T-1}`` and ``eps ~ N(0, I)``, noise
-    the latents with ``noise_scheduler.add_noise``, predict ``eps`` with conditioning dropout (the
-    network's training mode), ``loss = loss_function(pred, eps)``, backward, optimiser step, EMA update.
+    the latents with ``noise_scheduler.add_noise``, predict the network's ``prediction_type`` target
+    (``eps``, the velocity ``v`` or ``z_0``) with conditioning dropout (the network's training mode),
+    ``loss = loss_function(pred, target)``, backward, optimiser step, EMA update.
 
     Args:
         device, max_epochs, train_data_loader, optimizer, epoch_length, train_handlers, amp,
@@ -372,11 +373,17 @@ class Stage2Trainer(SupervisedTrainer):
                          loss_function=loss_function if loss_function is not None else nn.MSELoss(), **kwargs)
         core = _unwrap(network)
         if noise_scheduler is None:
-            noise_scheduler = build_scheduler("ddpm", core.num_train_timesteps, core.schedule)
+            noise_scheduler = build_scheduler("ddpm", core.num_train_timesteps, core.schedule,
+                                              prediction_type=core.prediction_type)
         if int(noise_scheduler.num_train_timesteps) != core.num_train_timesteps:
             raise ValueError(
                 f"noise_scheduler has num_train_timesteps={noise_scheduler.num_train_timesteps}, the network "
                 f"says {core.num_train_timesteps}."
+            )
+        if str(noise_scheduler.prediction_type) != core.prediction_type:
+            raise ValueError(
+                f"noise_scheduler has prediction_type={noise_scheduler.prediction_type!r}, the network predicts "
+                f"{core.prediction_type!r}."
             )
         self.noise_scheduler = noise_scheduler
         self.ema = ema
@@ -395,14 +402,20 @@ class Stage2Trainer(SupervisedTrainer):
         t = torch.randint(0, self.noise_scheduler.num_train_timesteps, (z.shape[0],), device=device).long()
         self.noise_scheduler.to(device)
         noisy = self.noise_scheduler.add_noise(original_samples=z, noise=noise, timesteps=t)
-        engine.state.output = {Keys.IMAGE: noisy, Keys.LABEL: noise}
+        if core.prediction_type == "v_prediction":
+            target = self.noise_scheduler.get_velocity(z, noise, t)
+        elif core.prediction_type == "sample":
+            target = z
+        else:
+            target = noise
+        engine.state.output = {Keys.IMAGE: noisy, Keys.LABEL: target}
         net.train()
         engine.optimizer.zero_grad(set_to_none=engine.optim_set_to_none)
 
         def _step() -> None:
             pred = net(noisy, t, template=template, text=text, covariates=cov)
             engine.state.output[Keys.PRED] = pred
-            engine.state.output[Keys.LOSS] = engine.loss_function(pred, noise).mean()
+            engine.state.output[Keys.LOSS] = engine.loss_function(pred, target).mean()
 
         if engine.amp and engine.scaler is not None:
             with torch.autocast("cuda", **engine.amp_kwargs):

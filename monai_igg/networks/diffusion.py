@@ -98,6 +98,13 @@ class LatentGeodesicDiffusion(nn.Module):
         text_drop_prob: probability of replacing the text (+ covariate) condition by its null.
         num_train_timesteps, schedule: the noise schedule the model is trained with (kept so that the
             sampler can build a matching scheduler).
+        prediction_type: what the network predicts, as MONAI's schedulers name it: ``"v_prediction"``
+            (default, ``v = sqrt(a) eps - sqrt(1 - a) z_0``), ``"epsilon"`` (the paper's choice) or
+            ``"sample"`` (``z_0``). Why v by default: with the cosine schedule at T = 500 ``alpha_bar`` at
+            the last step is ~1e-8, so an epsilon model's estimate of ``z_0`` divides its error by
+            ``sqrt(alpha_bar) ~ 1e-4`` in the first sampling steps; samples then depend on the clipping
+            range and come out over-dispersed (benchmarks/igg_figures.py: per-sample SSIM 0.962 vs 0.993,
+            no dose-response vs Spearman 0.9+). v-prediction is well conditioned at every step.
 
     Raises:
         ValueError: inconsistent sizes or probabilities outside [0, 1].
@@ -128,6 +135,7 @@ class LatentGeodesicDiffusion(nn.Module):
         text_drop_prob: float = 0.1,
         num_train_timesteps: int = 500,
         schedule: str = "cosine",
+        prediction_type: str = "v_prediction",
     ) -> None:
         super().__init__()
         if spatial_dims not in (2, 3):
@@ -151,6 +159,10 @@ class LatentGeodesicDiffusion(nn.Module):
                 raise ValueError(f"{name} must be in [0, 1], got {p}.")
         if max_text_tokens is not None and max_text_tokens < 1:
             raise ValueError(f"max_text_tokens must be None or >= 1, got {max_text_tokens}.")
+        if prediction_type not in ("epsilon", "v_prediction", "sample"):
+            raise ValueError(
+                f"prediction_type must be 'epsilon', 'v_prediction' or 'sample', got {prediction_type!r}."
+            )
         if fold_frames is None:
             fold_frames = spatial_dims == 3
         if spatial_dims == 3 and not fold_frames:
@@ -171,6 +183,7 @@ class LatentGeodesicDiffusion(nn.Module):
             "resblock_updown": bool(resblock_updown), "fold_frames": bool(fold_frames),
             "template_drop_prob": float(template_drop_prob), "text_drop_prob": float(text_drop_prob),
             "num_train_timesteps": int(num_train_timesteps), "schedule": str(schedule),
+            "prediction_type": str(prediction_type),
         }
         self.spatial_dims = spatial_dims
         self.latent_channels = int(latent_channels)
@@ -186,6 +199,7 @@ class LatentGeodesicDiffusion(nn.Module):
         self.text_drop_prob = float(text_drop_prob)
         self.num_train_timesteps = int(num_train_timesteps)
         self.schedule = str(schedule)
+        self.prediction_type = str(prediction_type)
         self.template_channels = self.image_channels * spatial_dims
         self.pad_multiple = 2 ** (len(channels) - 1)
 

@@ -96,7 +96,10 @@ def guided_noise(
     null_cond: torch.Tensor | None = None,
     null_context: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Dual-guided noise prediction with one batched call of ``model.denoise``.
+    """Dual-guided prediction with one batched call of ``model.denoise``.
+
+    The output is what the model predicts (``eps``, ``v`` or ``z_0``, its ``prediction_type``): each is an
+    affine function of the others at fixed ``(x, t)``, so the guidance combination means the same for all.
 
     Args:
         model: a :class:`~monai_igg.networks.diffusion.LatentGeodesicDiffusion` (anything with
