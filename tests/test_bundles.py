@@ -99,6 +99,7 @@ def _tiny(bundle: str) -> dict:
             "text_drop_prob": 0.1,
             "num_train_timesteps": 20,
             "schedule": "cosine",
+            "prediction_type": "v_prediction",
         },
         "diffusion_training": {
             "max_epochs": 2,

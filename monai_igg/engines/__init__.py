@@ -1,29 +1,10 @@
-"""MONAI / ignite engines of IGG: the stage-1 (NeurEPDiff) trainer."""
+"""MONAI / ignite engines of IGG: the stage-1 (NeurEPDiff) and stage-2 (latent diffusion) trainers,
+the IGG sampler (paper Alg. 2), writers, and the glue the MONAI bundles call."""
 
-from .stage1 import (
-    ModelConfig,
-    PairPrepareBatch,
-    Stage1Evaluator,
-    Stage1Schedule,
-    Stage1Trainer,
-    build_stage1_evaluator,
-    build_stage1_trainer,
-    latest_checkpoint,
-    load_autoencoder,
-    stage1_validation_metrics,
-    train_autoencoder,
-)
+from . import bundle, sampler, stage1, stage2, writers
+from .sampler import *  # noqa: F401,F403
+from .stage1 import *  # noqa: F401,F403
+from .stage2 import *  # noqa: F401,F403
+from .writers import *  # noqa: F401,F403
 
-__all__ = [
-    "Stage1Schedule",
-    "PairPrepareBatch",
-    "Stage1Trainer",
-    "Stage1Evaluator",
-    "ModelConfig",
-    "build_stage1_trainer",
-    "build_stage1_evaluator",
-    "stage1_validation_metrics",
-    "train_autoencoder",
-    "latest_checkpoint",
-    "load_autoencoder",
-]
+__all__ = [*stage1.__all__, *stage2.__all__, *sampler.__all__, *writers.__all__, "bundle"]

@@ -1,26 +1,12 @@
-"""Networks of IGG: the NeurEPDiff autoencoder (FNO propagator) and the latent geodesic diffusion model."""
+"""Networks of IGG: the NeurEPDiff autoencoder (FNO propagator), the latent geodesic diffusion model,
+dual classifier-free guidance, EMA and the text / covariate encoders."""
 
-from .autoencoder import (
-    OUTPUT_KEYS,
-    NeurEPDiffAutoencoder,
-    NeurEPDiffDecoder,
-    NeurEPDiffEncoder,
-    PeriodicConvBlock,
-    fourier_upsample,
-    metric_symbol,
-)
-from .fno import FNO, FNOBlock, LatentGeodesicPropagator, SpectralConv
+from . import autoencoder, diffusion, ema, fno, guidance, text
+from .autoencoder import *  # noqa: F401,F403
+from .diffusion import *  # noqa: F401,F403
+from .ema import *  # noqa: F401,F403
+from .fno import *  # noqa: F401,F403
+from .guidance import *  # noqa: F401,F403
+from .text import *  # noqa: F401,F403
 
-__all__ = [
-    "NeurEPDiffAutoencoder",
-    "NeurEPDiffEncoder",
-    "NeurEPDiffDecoder",
-    "PeriodicConvBlock",
-    "fourier_upsample",
-    "metric_symbol",
-    "OUTPUT_KEYS",
-    "SpectralConv",
-    "FNOBlock",
-    "FNO",
-    "LatentGeodesicPropagator",
-]
+__all__ = [*autoencoder.__all__, *fno.__all__, *diffusion.__all__, *guidance.__all__, *ema.__all__, *text.__all__]
