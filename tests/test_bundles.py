@@ -323,9 +323,8 @@ def test_train_property_check(bundle, tmp_path, shared_data):
         simulation_dir=str(shared_data / bundle),
     )
     assert wf.check_properties() == []
-    trainer = (
-        wf.train_trainer if hasattr(wf, "train_trainer") else wf.parser.get_parsed_content("train#trainer")
-    )
+    trainer = wf.trainer  # the MONAI property train#trainer: the stage-1 trainer
+    assert type(trainer).__name__ == "Stage1Trainer"
     assert trainer.state.max_epochs == 3 == wf.max_epochs
     assert len(wf.train_dataset) > 0
     # the cohort was generated on demand into the configured cache folder
