@@ -104,6 +104,15 @@ def _default_channels(levels: int, base: int = 16, cap: int = 128) -> tuple[int,
     return tuple(min(base * 2**i, cap) for i in range(max(levels, 1)))
 
 
+def _resolve_channels(downsample: int, channels: Optional[Sequence[int]]) -> tuple[int, tuple[int, ...]]:
+    """Levels of ``downsample`` and one channel count per level (defaults when ``channels`` is None)."""
+    levels = _check_downsample(downsample)
+    chans = tuple(channels) if channels is not None else _default_channels(levels)
+    if len(chans) != max(levels, 1):
+        raise ValueError(f"channels needs {max(levels, 1)} entries for downsample={downsample}, got {tuple(chans)}.")
+    return levels, chans
+
+
 class NeurEPDiffEncoder(nn.Module):
     """``E(s, f) -> z0``: convolutional encoder of an image pair into a latent velocity.
 
@@ -133,12 +142,7 @@ class NeurEPDiffEncoder(nn.Module):
         norm: ActType = None,
     ) -> None:
         super().__init__()
-        levels = _check_downsample(downsample)
-        chans = tuple(channels) if channels is not None else _default_channels(levels)
-        if len(chans) != max(levels, 1):
-            raise ValueError(
-                f"channels needs {max(levels, 1)} entries for downsample={downsample}, got {tuple(chans)}."
-            )
+        levels, chans = _resolve_channels(downsample, channels)
         if blocks_per_level < 0:
             raise ValueError(f"blocks_per_level must be >= 0, got {blocks_per_level}.")
         blocks: list[nn.Module] = []
@@ -272,12 +276,7 @@ class NeurEPDiffDecoder(nn.Module):
         norm: ActType = None,
     ) -> None:
         super().__init__()
-        levels = _check_downsample(downsample)
-        chans = tuple(channels) if channels is not None else _default_channels(levels)
-        if len(chans) != max(levels, 1):
-            raise ValueError(
-                f"channels needs {max(levels, 1)} entries for downsample={downsample}, got {tuple(chans)}."
-            )
+        levels, chans = _resolve_channels(downsample, channels)
         if velocity_smoothing < 0:
             raise ValueError(f"velocity_smoothing must be >= 0, got {velocity_smoothing}.")
         if learned_levels is None:

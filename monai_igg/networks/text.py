@@ -314,8 +314,9 @@ class _TransformersTextEncoder(TextEncoder):
         self.tokenizer: Any = None
         self.model: Any = None
 
+    @abstractmethod
     def _forward(self, batch: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        raise NotImplementedError
+        """Model-specific forward: token embeddings ``(B, L, E)`` and pooled vectors ``(B, E)``."""
 
     def _encode_batch(self, texts: list[str]) -> list[tuple[torch.Tensor, torch.Tensor]]:
         batch = self.tokenizer(
