@@ -22,6 +22,7 @@ from monai.bundle import ConfigParser, ConfigWorkflow
 from monai.bundle.config_item import ConfigComponent, ConfigExpression
 from PIL import Image
 
+from monai_igg.data.datalist import PATH_KEYS
 from monai_igg.engines import bundle as glue
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,6 +87,8 @@ def _tiny(bundle: str) -> dict:
             "n_saved": None,
             "val_interval": 3,
             "ssim_win_size": 3,
+            "lr_schedule": "cosine_per_stage",
+            "identity_fraction": 0.5,
         },
         "diffusion_config": {
             "cross_attention_dim": 8,
@@ -100,6 +103,8 @@ def _tiny(bundle: str) -> dict:
             "num_train_timesteps": 20,
             "schedule": "cosine",
             "prediction_type": "v_prediction",
+            "context_to_timestep": False,
+            "covariate_drop_prob": 0.5,
         },
         "diffusion_training": {
             "max_epochs": 2,
@@ -342,15 +347,7 @@ def test_missing_file_fails_before_training(tmp_path, shared_data):
     missing = tmp_path / "gone" / "ses-1.nii.gz"
     for split in ("training", "validation", "test"):
         for e in doc.get(split, []):
-            for k in (
-                "source",
-                "target",
-                "v0",
-                "velocity",
-                "detjac",
-                "source_ventricles",
-                "target_ventricles",
-            ):
+            for k in PATH_KEYS:  # every file key, so that only the planted one is missing
                 if k in e:
                     e[k] = str(shared_data / bundle / e[k])
     doc["validation"][0]["target"] = str(missing)
@@ -517,7 +514,7 @@ def test_cli_training_inference_evaluate(trained_2d, tmp_path):
         assert all((out / "inference" / f).is_file() for f in item["files"])
         _check_sequence_outputs(out / "inference" / item["name"], (16, 16), 1)
 
-    _bundle_cli(
+    log = _bundle_cli(
         "evaluate",
         _configs(bundle, "inference.json", "evaluate.json") + [trained_2d["tiny"]],
         bundle_root=BUNDLES_DIR / bundle,
@@ -527,6 +524,10 @@ def test_cli_training_inference_evaluate(trained_2d, tmp_path):
     rep = _check_report(out / "evaluation")
     assert rep["pairs"] >= 1 and rep["geodesic"]["v0_relative_l2_vs_ground_truth"] is not None
     assert set(rep["dose_response"]["groups"]) == {"CN", "AD"}
+    # the simulated cohort's true futures are in the report, and the run ends with its summary
+    assert all("ground_truth" in c for c in rep["dose_response"]["cells"])
+    assert rep["dose_response"]["training_range"][0] <= rep["dose_response"]["training_range"][1]
+    assert "IGG main-job summary" in log and "report.md" in log
 
 
 @pytest.mark.slow

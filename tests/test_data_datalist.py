@@ -221,3 +221,37 @@ def test_oasis_missing_image_and_unknown_diagnosis(tmp_path):
     csv.write_text(OASIS_HEADER + "S1,S1_MR_d0000,0,70,F,FTD,a.nii.gz\n")
     with pytest.raises(ValueError, match=r"line 2: unknown diagnosis 'FTD'; allowed labels are \['CN', 'MCI', 'AD'\]"):
         read_sessions_csv(csv)
+
+
+def test_relative_output_folders_are_not_applied_twice(tmp_path, monkeypatch):
+    """Paths given relative to the working directory are stored relative to the datalist's folder."""
+    from monai_igg.data import simulate_brain_cohort
+
+    monkeypatch.chdir(tmp_path)
+    datalist = simulate_brain_cohort(Path("outputs") / "run" / "data", size=16, num_subjects=2, seed=1)
+    assert not datalist.is_absolute()
+    doc = json.loads(datalist.read_text())
+    for e in doc["training"]:
+        for key in ("source", "target", "v0", "progression"):
+            assert e[key].startswith("sub-"), (key, e[key])  # relative to the datalist, no doubled prefix
+    # from another working directory, by absolute or relative path
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    monkeypatch.chdir(other)
+    for path in (tmp_path / datalist, Path("..") / datalist):
+        entries = load_longitudinal_datalist(path)
+        assert all(Path(e["source"]).is_file() for e in entries)
+    # the folder moved as a whole still loads
+    moved = tmp_path / "moved"
+    (tmp_path / "outputs" / "run" / "data").rename(moved)
+    assert all(Path(e["target"]).is_file() for e in load_longitudinal_datalist(moved / "datalist.json"))
+
+
+def test_paths_outside_the_datalist_folder_stay_absolute(tmp_path, monkeypatch):
+    img = _touch(tmp_path / "images" / "a.nii.gz")
+    monkeypatch.chdir(tmp_path / "images")
+    e = {**_entry(tmp_path, "s1"), "source": "a.nii.gz"}  # relative to the working directory
+    path = write_datalist(tmp_path / "lists" / "d.json", [e])
+    stored = json.loads(path.read_text())["training"][0]["source"]
+    assert Path(stored).is_absolute() and Path(stored) == img
+    assert load_longitudinal_datalist(path)[0]["source"] == str(img)

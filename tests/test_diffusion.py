@@ -136,3 +136,62 @@ def test_bad_input():
         tiny(text_drop_prob=1.5)
     with pytest.raises(ValueError, match="fold_frames"):
         tiny(3, fold_frames=False)
+
+
+def test_context_reaches_every_block_through_the_timestep_embedding():
+    """The flattened context is added to the timestep embedding (which every ResNet block reads)."""
+    x = torch.randn(2, 5, 3, 4, 4)
+    t = torch.tensor([3, 3])
+    seen = {}
+    for on in (False, True):
+        net = tiny(context_to_timestep=on).eval()
+        real = net.unet.forward
+
+        def spy(*args, _on=on, _real=real, **kwargs):
+            seen[_on] = kwargs.get("class_labels")
+            return _real(*args, **kwargs)
+
+        net.unet.forward = spy
+        cond, ctx = net.encode_conditions(None, None, {"interval_years": [0.5, 5.0]}, batch_size=2)
+        net.denoise(x, t, cond, ctx)
+        if on:
+            assert torch.equal(seen[True], ctx.flatten(1))
+            # once trained (non-zero output layer) the timestep path alone separates the two intervals
+            torch.nn.init.normal_(net.unet.class_embedding[-1].weight, std=0.5)
+            emb = net.unet.class_embedding(ctx.flatten(1))
+            assert emb.shape == (2, 8 * 4) and not torch.allclose(emb[0], emb[1])
+    assert seen[False] is None
+    args = dict(text_embed_dim=E, cross_attention_dim=16, covariates=DEFAULT_COVARIATES, channels=(8, 16),
+                attention_levels=(False, True), num_head_channels=8, norm_num_groups=8, num_train_timesteps=50)
+    fresh = LatentGeodesicDiffusion(2, 3, 5, (4, 4), (16, 16), context_to_timestep=True, **args).eval()
+    base = LatentGeodesicDiffusion(2, 3, 5, (4, 4), (16, 16), context_to_timestep=False, **args).eval()
+    base.load_state_dict({k: v for k, v in fresh.state_dict().items() if "class_embedding" not in k})
+    for p in base.unet.out.parameters():  # MONAI zero-initialises the output: make the comparison informative
+        torch.nn.init.normal_(p, std=0.05)
+    fresh.unet.out.load_state_dict(base.unet.out.state_dict())
+    # zero-initialised: a new model starts as the plain UNet
+    cov = {"interval_years": [0.5, 5.0]}
+    assert torch.allclose(fresh(x, t, None, None, cov), base(x, t, None, None, cov), atol=1e-6)
+    with pytest.raises(ValueError, match="tokens"):
+        fresh.denoise(x, t, fresh.null_template_condition(2), torch.zeros(2, 2, 16))
+
+
+def test_covariates_drop_on_their_own():
+    net = tiny(covariate_drop_prob=0.5).train()
+    n = 4000
+    g = torch.Generator().manual_seed(0)
+    cov = {"age": torch.full((n,), 75.0), "interval_years": torch.full((n,), 2.0)}
+    # never drop text/template here: only the covariate-only dropout acts
+    tx = text(n)
+    _, ctx = net.encode_conditions(None, tx, cov, drop_template=torch.zeros(n, dtype=torch.bool),
+                                   drop_text=torch.zeros(n, dtype=torch.bool), generator=g)
+    k = net.covariate_embedding.num_tokens
+    null_cov = net.covariate_embedding.null_tokens(n)
+    dropped = (ctx[:, -k:] - null_cov).abs().flatten(1).amax(1) < 1e-7
+    assert 0.45 < dropped.float().mean() < 0.55
+    # the text tokens are untouched in every row
+    _, ref = net.eval().encode_conditions(None, tx, cov)
+    assert torch.equal(ref[:, :-k], ctx[:, :-k])
+    assert torch.equal(ref[~dropped, -k:], ctx[~dropped, -k:])
+    with pytest.raises(ValueError, match="covariate_drop_prob"):
+        tiny(covariate_drop_prob=1.5)

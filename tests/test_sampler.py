@@ -168,3 +168,72 @@ def test_3d_sampling_and_slice_montage(tmp_path):
     png = save_montage_png(res.images[0], tmp_path / "m3.png", detjac=res.detjac[0], zoom=1, slice_axis=0)
     with Image.open(png) as im:
         assert im.size[0] >= 3 * shape[1]
+
+
+PARAPHRASES = [
+    "75-year-old male, Alzheimer's disease; follow-up after 4 years",
+    "male, 75, AD, 4 years later",
+    "A 75 yo man with Alzheimer's, in 48 months",
+    "Alzheimer's disease, M, age 75, after 4.0 yrs",
+    "75-year-old man with AD; +4 years",
+]
+
+
+@pytest.fixture(scope="module")
+def covariate_model(tmp_path_factory):
+    """A tiny model whose text tokens carry nothing (text projection zeroed): only covariates condition it."""
+    torch.manual_seed(0)
+    ae = NeurEPDiffAutoencoder(2, 1, latent_channels=2, downsample=4, num_steps=3, metric=FluidMetric(2.0, 1.0, 3),
+                               fno_modes=2, fno_width=4, fno_layers=1, channels=(8, 8))
+    net = LatentGeodesicDiffusion(2, 2, 4, (4, 4), S, text_embed_dim=4, cross_attention_dim=8,
+                                  covariates=DEFAULT_COVARIATES, channels=(8, 8),
+                                  attention_levels=(False, True), num_head_channels=8, norm_num_groups=8,
+                                  num_train_timesteps=20)
+    for p in net.parameters():
+        if p.ndim > 1 and bool((p == 0).all()):
+            torch.nn.init.normal_(p, std=0.05)
+    with torch.no_grad():
+        net.text_proj.weight.zero_()
+        net.latent_scale.fill_(30.0)
+        net.latent_bound.fill_(2.0)
+        net.fit_covariate_range(torch.tensor([[0.5, 60.0, 0.0, 0.0], [4.5, 85.0, 1.0, 2.0]]))
+    path = tmp_path_factory.mktemp("emb") / "para.pt"
+    torch.save({t: torch.randn(4) for t in PARAPHRASES + ["a scan"]}, path)
+    return ae.eval(), net.eval(), PrecomputedTextEncoder(path)
+
+
+def _sample(sampler, text, covariates=None, seed=3):
+    g = torch.Generator().manual_seed(seed)
+    return sampler.sample(blob(1), [text], covariates, num_samples=1, num_inference_steps=3, generator=g).latents
+
+
+def test_paraphrases_give_the_same_covariates_and_samples(covariate_model):
+    ae, net, te = covariate_model
+    sampler = IGGSampler(ae, net, te, progress=False)
+    explicit = _sample(sampler, "a scan", {"age": 75, "sex": "M", "diagnosis": "AD", "interval_years": 4.0})
+    for text in PARAPHRASES:
+        assert torch.allclose(_sample(sampler, text), explicit, atol=1e-5), text
+    # explicit covariates win over what the text says
+    other = _sample(sampler, PARAPHRASES[0], {"interval_years": 1.0})
+    want = _sample(sampler, "a scan", {"age": 75, "sex": "M", "diagnosis": "AD", "interval_years": 1.0})
+    assert torch.allclose(other, want, atol=1e-5) and not torch.allclose(other, explicit, atol=1e-2)
+    # without the parser the same instruction leaves the covariates missing: another sample
+    bare = IGGSampler(ae, net, te, progress=False, parse_instructions=False)
+    assert not torch.allclose(_sample(bare, PARAPHRASES[0]), explicit, atol=1e-2)
+
+
+def test_requests_outside_the_training_range_warn(covariate_model):
+    ae, net, te = covariate_model
+    assert net.training_ranges() == {"interval_years": (0.5, 4.5), "age": (60.0, 85.0)}
+    sampler = IGGSampler(ae, net, te, progress=False)
+    with pytest.warns(UserWarning, match=r"'interval_years' = \[6.0\].*\[0.5, 4.5\]"):
+        _sample(sampler, "a scan", {"interval_years": 6.0, "age": 70, "sex": "F", "diagnosis": "CN"})
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _sample(sampler, "a scan", {"interval_years": 2.0, "age": 70, "sex": "F", "diagnosis": "CN"})
+    # the range travels with the weights
+    clone = LatentGeodesicDiffusion.from_config(net.config)
+    clone.load_state_dict(net.state_dict())
+    assert clone.training_ranges() == net.training_ranges()

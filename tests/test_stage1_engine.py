@@ -1,4 +1,5 @@
 import copy
+import math
 
 import pytest
 import torch
@@ -187,3 +188,46 @@ def test_bad_batches_and_arguments():
         build_stage1_trainer(_ae(), bad, checkpoint_interval=0)
     with pytest.raises(ValueError, match="joint_registration"):
         build_stage1_trainer(_ae(), bad, joint_registration="stationary")
+
+
+def test_cosine_per_stage_learning_rate(tmp_path):
+    """Within each stage the rate falls along a half cosine to lr_min_factor * lr; it restarts per stage."""
+    data = _pairs(seed=3) * 4  # 4 iterations per epoch
+    ae = _ae(seed=0)
+    lr = 1e-3
+    trainer = build_stage1_trainer(ae, data, schedule=[("autoencoder", 2), ("propagator", 1)], lr=lr,
+                                   lr_schedule="cosine_per_stage", lr_min_factor=0.1, progress=False,
+                                   checkpoint_dir=tmp_path, checkpoint_interval=1)
+    rates = []
+    trainer.add_event_handler(Events.ITERATION_STARTED, lambda e: rates.append(e.optimizer.param_groups[0]["lr"]))
+    trainer.run()
+    assert len(rates) == 12
+    assert rates[0] == pytest.approx(lr)  # start of stage 1
+    assert rates[4] == pytest.approx(lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * 0.5))))  # its middle
+    assert all(a > b for a, b in zip(rates[:7], rates[1:8]))  # falls monotonically within the stage
+    assert rates[8] == pytest.approx(lr)  # the propagator stage restarts
+    assert min(rates) > 0.1 * lr - 1e-12
+    # the schedule's state is part of the checkpoint (an interrupted run resumes at the same rate)
+    assert "lr_scheduler" in torch.load(latest_checkpoint(tmp_path), weights_only=False)
+    with pytest.raises(ValueError, match="lr_schedule"):
+        build_stage1_trainer(_ae(), data, lr_schedule="step")
+
+
+def test_identity_pairs_join_the_image_stages_only():
+    data = _pairs(seed=4)  # batch of 2
+    ae = _ae(seed=0)
+    seen = []
+    real = ae.forward
+
+    def spy(source, target, *args, **kwargs):
+        same = [bool(torch.equal(s, t)) for s, t in zip(source, target)]
+        seen.append((kwargs.get("path"), source.shape[0], same))
+        return real(source, target, *args, **kwargs)
+
+    ae.forward = spy
+    build_stage1_trainer(ae, data, schedule=[("autoencoder", 1), ("propagator", 1), ("joint", 1)],
+                         identity_fraction=0.5, progress=False).run()
+    assert [s[:2] for s in seen] == [("numerical", 3), ("both", 2), ("both", 3)]
+    assert seen[0][2] == [False, False, True]  # the appended pair is (s, s)
+    with pytest.raises(ValueError, match="identity_fraction"):
+        build_stage1_trainer(_ae(), data, identity_fraction=1.5)

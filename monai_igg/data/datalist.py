@@ -86,6 +86,7 @@ PATH_KEYS = (
     "target_label",
     "source_ventricles",
     "target_ventricles",
+    "progression",
 )
 _REQUIRED = {"brain": BRAIN_REQUIRED_KEYS, "plant": PLANT_REQUIRED_KEYS}
 # Numeric codes are deliberately not accepted: their meaning differs between cohorts (ADNI: 1 = male,
@@ -215,15 +216,22 @@ def validate_entry(
 
 
 def _portable(value: Any, key: str, root: Path) -> Any:
+    """A path as stored in a datalist: relative to the datalist's folder when it lies inside it.
+
+    ``value`` is a path as any Python caller gives one: absolute, or relative to the current working
+    directory. It is resolved first, so that a relative output folder is not applied twice.
+    """
     if key not in PATH_KEYS or value is None:
         return value
-    p = Path(value)
-    if p.is_absolute():
-        try:
-            return p.resolve().relative_to(root.resolve()).as_posix()
-        except ValueError:
-            return str(p)
-    return p.as_posix()
+    p = Path(os.path.abspath(value))
+    try:
+        return p.relative_to(Path(os.path.abspath(root))).as_posix()
+    except ValueError:
+        pass
+    try:  # symlinked folders (e.g. /tmp on macOS): compare the real paths too
+        return p.resolve().relative_to(root.resolve()).as_posix()
+    except ValueError:
+        return p.as_posix()
 
 
 def _jsonable(value: Any) -> Any:
@@ -241,7 +249,11 @@ def write_datalist(
     test: Iterable[Mapping[str, Any]] = (),
     metadata: Optional[Mapping[str, Any]] = None,
 ) -> Path:
-    """Write a datalist JSON; absolute paths inside the datalist's folder become relative.
+    """Write a datalist JSON whose paths are relative to the datalist's own folder (MONAI's convention).
+
+    Paths in the entries are read as usual in Python: absolute, or relative to the current working
+    directory. Those inside the datalist's folder are written relative to it (so the folder can be moved
+    as a whole); others are written as absolute paths.
 
     Args:
         path: output JSON file (parent folders are created).

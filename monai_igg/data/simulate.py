@@ -14,7 +14,7 @@ from ``v0 = tau * w``, with the subject's yearly progression velocity ``w = K m`
   momentum points out of the ventricles, so the ventricles grow;
 - cortical atrophy: ``m_c = (G_sigma * GM) grad(G_sigma * M)`` (M the brain mask): inward at the
   cortex, so the brain surface recedes;
-- a small random component (a random smooth velocity),
+- a small random component (a random smooth velocity whose momentum lies in the head),
 
 each turned into a velocity by ``K`` and scaled to a maximal speed in mm / year. The ventricle and cortex
 rates grow with the diagnosis (``ventricle_rate_mm``, ``cortex_rate_mm``: CN < MCI < AD) and with age
@@ -57,12 +57,14 @@ __all__ = [
     "DEFAULT_CORTEX_RATE_MM",
     "smooth_periodic",
     "progression_directions",
+    "progression_velocity",
+    "ground_truth_response",
     "simulate_brain_cohort",
     "demo_pair",
 ]
 
 PathLike = Union[str, os.PathLike]
-GENERATOR_VERSION = "monai_igg.data.simulate/1"
+GENERATOR_VERSION = "monai_igg.data.simulate/2"  # 2: writes the progression directions
 DEFAULT_VENTRICLE_RATE_MM = {"CN": 0.4, "MCI": 0.8, "AD": 1.5}
 DEFAULT_CORTEX_RATE_MM = {"CN": 0.2, "MCI": 0.4, "AD": 0.75}
 
@@ -178,7 +180,8 @@ def _existing_cohort(datalist: Path, phash: str) -> Optional[Dict[str, Any]]:
     root = datalist.parent
     for split in ("training", "validation", "test"):
         for e in doc.get(split, []):
-            for k in ("source", "target", "v0", "velocity", "detjac", "source_ventricles", "target_ventricles"):
+            for k in ("source", "target", "v0", "velocity", "detjac", "source_ventricles", "target_ventricles",
+                      "progression"):
                 if k in e and not (root / e[k]).is_file():
                     return None
     return doc
@@ -198,6 +201,7 @@ def simulate_brain_cohort(
     ventricle_rate_mm: Optional[Mapping[str, float]] = None,
     cortex_rate_mm: Optional[Mapping[str, float]] = None,
     random_rate_mm: float = 0.15,
+    random_in_brain: bool = True,
     age_effect: float = 0.02,
     subject_displacement_mm: float = 5.0,
     subject_smoothness: float = 1.5,
@@ -231,6 +235,8 @@ def simulate_brain_cohort(
             (default :data:`DEFAULT_VENTRICLE_RATE_MM`).
         cortex_rate_mm: max cortical speed (mm / year) per diagnosis (default :data:`DEFAULT_CORTEX_RATE_MM`).
         random_rate_mm: max speed (mm / year) of the random progression component.
+        random_in_brain: confine the random component's momentum to the head (its background part would
+            move no tissue, so no method could recover it from the images).
         age_effect: relative rate increase per year of baseline age above 70.
         subject_displacement_mm: max initial speed of the inter-subject random warp (mm).
         subject_smoothness: ``smoothness`` of :meth:`FluidMetric.random_velocity` for subject warps.
@@ -287,6 +293,7 @@ def simulate_brain_cohort(
         "ventricle_rate_mm": {d: float(vent_rate[d]) for d in labels},
         "cortex_rate_mm": {d: float(cort_rate[d]) for d in labels},
         "random_rate_mm": random_rate_mm,
+        "random_in_brain": bool(random_in_brain),
         "age_effect": age_effect,
         "subject_displacement_mm": subject_displacement_mm,
         "subject_smoothness": subject_smoothness,
@@ -343,15 +350,28 @@ def simulate_brain_cohort(
 
         # --- the subject's yearly progression velocity w (voxels / year)
         dirs = progression_directions(anat["ventricles"], anat["gm"], anat["mask"], metric, momentum_sigma)
-        rand_dir = _unit(metric.random_velocity(1, size, 1.0, smoothness=2.0, generator=gen, dtype=dtype))
+        rand_dir = metric.random_velocity(1, size, 1.0, smoothness=2.0, generator=gen, dtype=dtype)
+        if random_in_brain:
+            # Tissue-free background carries no image information, so a velocity there cannot be recovered
+            # from any scan pair; confine the random momentum to the (smoothed) head.
+            head = smooth_periodic(anat["mask"], 2.0 * momentum_sigma)
+            rand_dir = metric.velocity(head * metric.momentum(rand_dir))
+        rand_dir = _unit(rand_dir)
         age_factor = max(0.0, 1.0 + age_effect * (age - 70.0))
         a_v = vent_rate[dx] * age_factor / voxel_mm
         a_c = cort_rate[dx] * age_factor / voxel_mm
         a_r = random_rate_mm / voxel_mm
         w = a_v * dirs["ventricles"] + a_c * dirs["cortex"] + a_r * rand_dir
+        # the counterfactual API must rebuild exactly this velocity from the saved directions
+        assert a_r == _random_speed(random_rate_mm, voxel_mm)
 
         folder = out / sid
         src_path = save_image(_rician(src_clean, noise_std, gen)[0], folder / "ses-0.nii.gz", affine)
+        # the three unit directions, so that the true future is known for any interval / diagnosis / age
+        prog_path = save_field(
+            torch.cat([dirs["ventricles"], dirs["cortex"], rand_dir]), folder / "ses-0_progression.nii.gz", affine,
+            geodesic=True,
+        )
         src_vent_path = save_image(anat["ventricles"][0], folder / "ses-0_ventricles.nii.gz", affine)
         vent_mask = anat["ventricles"] > 0.5
         vol_src = float(anat["ventricles"].sum())
@@ -383,6 +403,7 @@ def simulate_brain_cohort(
                 "v0": str(save_field(v0[0], folder / f"{name}_v0.nii.gz", affine, geodesic=False)),
                 "detjac": str(save_image(detjac[0], folder / f"{name}_detjac.nii.gz", affine)),
                 "source_ventricles": str(src_vent_path),
+                "progression": str(prog_path),
                 "target_ventricles": str(save_image(tgt_vent[0], folder / f"{name}_ventricles.nii.gz", affine)),
                 "ventricle_volume_source": round(vol_src * voxel_mm**spatial_dims, 4),
                 "ventricle_volume_target": round(float(tgt_vent.sum()) * voxel_mm**spatial_dims, 4),
@@ -417,6 +438,94 @@ def simulate_brain_cohort(
     )
     (out / "LICENSE_MNI.txt").write_text((ASSETS_DIR / "LICENSE_MNI.txt").read_text())
     return datalist
+
+
+def _random_speed(random_rate_mm: float, voxel_mm: float) -> float:
+    return random_rate_mm / voxel_mm
+
+
+def progression_velocity(
+    directions: torch.Tensor,
+    params: Mapping[str, Any],
+    voxel_mm: float,
+    diagnosis: str,
+    age: float,
+    interval_years: float,
+) -> torch.Tensor:
+    """The simulator's ground-truth initial velocity ``v0 = tau * w`` for any diagnosis, age and interval.
+
+    A simulated subject's progression is fixed by three unit-speed directions (saved per subject as
+    ``ses-0_progression.nii.gz``, datalist key ``"progression"``) and the cohort's rates, so its true
+    future can be computed for a counterfactual instruction (another interval or diagnosis), which is
+    the ground truth of a dose-response curve.
+
+    Args:
+        directions: ``(3, D, *S)`` (ventricle, cortex, random directions) or ``(B, 3, D, *S)``.
+        params: the cohort's ``params`` (datalist metadata) with ``ventricle_rate_mm``, ``cortex_rate_mm``,
+            ``random_rate_mm`` and ``age_effect``.
+        voxel_mm: the grid's voxel size (datalist metadata ``voxel_mm``).
+        diagnosis: a label of ``params["ventricle_rate_mm"]``.
+        age: baseline age in years.
+        interval_years: the interval ``tau``.
+
+    Returns:
+        ``v0`` ``(B, D, *S)`` in voxels (B = 1 for unbatched ``directions``).
+
+    Raises:
+        ValueError: unknown diagnosis, negative interval or a ``directions`` tensor of the wrong layout.
+    """
+    unbatched = directions.ndim >= 4 and directions.shape[0] == 3 and directions.ndim == directions.shape[1] + 2
+    d = directions[None] if unbatched else directions
+    if d.ndim < 5 or d.shape[1] != 3 or d.ndim != d.shape[2] + 3:
+        raise ValueError(f"`directions` must be (3, D, *S) or (B, 3, D, *S), got shape {tuple(directions.shape)}.")
+    rates_v, rates_c = params["ventricle_rate_mm"], params["cortex_rate_mm"]
+    if diagnosis not in rates_v:
+        raise ValueError(f"unknown diagnosis {diagnosis!r}; the cohort's labels are {list(rates_v)}.")
+    if interval_years < 0:
+        raise ValueError(f"`interval_years` must be >= 0, got {interval_years}.")
+    age_factor = max(0.0, 1.0 + float(params["age_effect"]) * (float(age) - 70.0))
+    a_v = float(rates_v[diagnosis]) * age_factor / voxel_mm
+    a_c = float(rates_c[diagnosis]) * age_factor / voxel_mm
+    a_r = _random_speed(float(params["random_rate_mm"]), voxel_mm)
+    w = a_v * d[:, 0] + a_c * d[:, 1] + a_r * d[:, 2]
+    return float(interval_years) * w
+
+
+def ground_truth_response(
+    directions: torch.Tensor,
+    region: torch.Tensor,
+    params: Mapping[str, Any],
+    voxel_mm: float,
+    diagnosis: str,
+    age: float,
+    interval_years: float,
+) -> float:
+    """True relative volume of ``region`` after ``interval_years``: ``sum(R * det D phi_1) / sum(R)``.
+
+    The geodesic is shot with the cohort's own metric, number of steps and integrator (``params``), from
+    :func:`progression_velocity`; this is the quantity the IGG evaluation reports for samples.
+
+    Args:
+        directions: ``(3, D, *S)`` progression directions of one subject.
+        region: ``(1, *S)`` region weights (e.g. the baseline ventricle map).
+        params, voxel_mm, diagnosis, age, interval_years: see :func:`progression_velocity`.
+
+    Returns:
+        the weighted mean Jacobian determinant of ``phi_1`` over ``region`` (1.0: no change).
+
+    Raises:
+        ValueError: an empty region, or see :func:`progression_velocity`.
+    """
+    g = _geodesic()
+    weights = region.to(torch.float64)
+    if float(weights.sum()) <= 0:
+        raise ValueError("`region` is empty: the response of an empty region is undefined.")
+    v0 = progression_velocity(directions.to(torch.float64), params, voxel_mm, diagnosis, age, interval_years)
+    m = params["metric"]
+    metric = g.FluidMetric(alpha=m["alpha"], gamma=m["gamma"], power=m["power"])
+    phi, _ = g.integrate(g.shoot(v0, metric, num_steps=int(params["num_steps"]), method=params["method"]))
+    detjac = g.jacobian_determinant(phi[:, -1])[0]
+    return float((detjac * weights).sum() / weights.sum())
 
 
 def demo_pair(

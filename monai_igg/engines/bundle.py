@@ -73,6 +73,9 @@ __all__ = [
     "spearman",
     "region_expansion",
     "evaluate_igg",
+    "evaluate_dose_response",
+    "report_summary",
+    "print_report_summary",
 ]
 
 logger = logging.getLogger(__name__)
@@ -530,7 +533,10 @@ def diffusion_trainer(
     core = _core(network)
     core.to(device)
     if not bool(core.normalization_fitted):
-        core.fit_normalization(train_data.latents.to(device), train_data.templates.to(device))
+        core.fit_normalization(
+            train_data.latents.to(device), train_data.templates.to(device),
+            covariates=None if train_data.covariates is None else train_data.covariates.to(device),
+        )
     resume_dir = output_dir if resume_dir is None else resume_dir
     resume_from = last_checkpoint(resume_dir) if resume else None
     return build_stage2_trainer(
@@ -571,8 +577,16 @@ def inference_items(
     covariates: Mapping[str, Any] | None = None,
     items: Sequence[Mapping[str, Any]] | None = None,
     max_items: int | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    parse_instructions: bool = True,
 ) -> list[dict[str, Any]]:
     """The (template, instruction, covariates) inputs of an inference run.
+
+    Covariates of each input, highest priority first: ``overrides`` (the bundle's ``--interval_years``,
+    ``--age``, ``--sex``, ``--diagnosis`` / ``--interval_hours`` flags; None = not given), the input's own
+    keys (``covariates``, datalist metadata), then what :func:`monai_igg.transforms.parse_instruction`
+    reads from its instruction text (``parse_instructions``), so that an instruction typed alone sets the
+    covariates the model was trained on.
 
     Precedence: ``items`` (a list of dicts with ``source`` and optional ``text`` and covariate keys),
     then one ``template`` (with ``instruction`` and ``covariates``), then the ``data_list_key`` split of
@@ -587,6 +601,8 @@ def inference_items(
         covariates: e.g. ``{"age": 72, "sex": "F", "diagnosis": "AD", "interval_years": 4}``.
         items: explicit inputs.
         max_items: keep the first N.
+        overrides: covariates applied to every input (None values are ignored).
+        parse_instructions: fill missing covariates from the instruction text.
 
     Returns:
         list of dicts with ``source`` (path), ``text``, ``covariates`` (dict), ``name`` and the other keys.
@@ -597,6 +613,7 @@ def inference_items(
     """
     from monai_igg.data.datalist import load_longitudinal_datalist
     from monai_igg.data.dataset import build_text
+    from monai_igg.transforms.instruction_parser import merge_covariates, parse_instruction
 
     if items is not None:
         raw = [dict(i) for i in items]
@@ -618,6 +635,13 @@ def inference_items(
         if not Path(e["source"]).is_file():
             raise FileNotFoundError(f"inference input [{i}]: template '{e['source']}' does not exist.")
         e = dict(e)
+        flags = {k: v for k, v in dict(overrides or {}).items() if v is not None}
+        unknown = sorted(set(flags) - set(keys))
+        if unknown:
+            raise ValueError(f"unknown covariate override(s) {unknown} for task {task!r}; known: {list(keys)}.")
+        explicit = {k: e[k] for k in keys if e.get(k) is not None}
+        parsed = parse_instruction(e["text"], task=task) if parse_instructions and e.get("text") else {}
+        e.update(merge_covariates(merge_covariates(parsed, explicit), flags))
         if not e.get("text"):
             try:
                 e["text"] = build_text(e, task=task)
@@ -720,6 +744,7 @@ class IGGInferer(Inferer):
         batch_size: samples denoised together.
         seed: seed of the sampling noise (each call advances it, so batches differ).
         progress: progress bar.
+        parse_instructions: let the sampler fill missing covariates from the instruction texts.
 
     Returns (``__call__``): dict with ``"samples"`` (:class:`~monai_igg.engines.sampler.IGGSample`, M *
     num_samples rows) and ``"confidence"`` (list of M :class:`ConfidenceBand`, or None).
@@ -739,6 +764,7 @@ class IGGInferer(Inferer):
         batch_size: int | None = None,
         seed: int = 0,
         progress: bool = False,
+        parse_instructions: bool = True,
     ) -> None:
         super().__init__()
         if num_samples < 1 or confidence_samples < 0:
@@ -757,6 +783,7 @@ class IGGInferer(Inferer):
         self.batch_size = batch_size
         self.seed = int(seed)
         self.progress = progress
+        self.parse_instructions = bool(parse_instructions)
         self._calls = 0
         self._sampler = None
 
@@ -771,6 +798,7 @@ class IGGInferer(Inferer):
                 scheduler=self.scheduler,
                 device=device,
                 progress=self.progress,
+                parse_instructions=self.parse_instructions,
             )
         return self._sampler
 
@@ -821,6 +849,16 @@ class IGGInferer(Inferer):
                 for m in range(inputs.shape[0])
             ]
         return {"samples": samples, "confidence": bands}
+
+
+def _frame_times(covariates: Mapping[str, Any] | None, num_steps: int) -> tuple[list[float] | None, str]:
+    """Frame times for figure labels: frame k of a geodesic ray to ``tau`` lies at ``k / T * tau``."""
+    cov = dict(covariates or {})
+    for key, unit in (("interval_years", "y"), ("interval_hours", "h")):
+        value = cov.get(key)
+        if isinstance(value, (int, float)) and math.isfinite(float(value)):
+            return [float(value) * k / max(num_steps, 1) for k in range(num_steps + 1)], unit
+    return None, ""
 
 
 def _save_rgb_png(image: torch.Tensor, path: Path) -> Path:
@@ -903,6 +941,7 @@ class IGGSampleWriter:
                 else:  # RGB label maps (plants): as an image
                     files.append(str(_save_rgb_png(plain_tmpl, folder / "template.png")))
             rows = torch.nonzero(idx == m).reshape(-1).tolist()
+            times, unit = _frame_times(item.get("covariates"), res.images.shape[1] - 1)
             sample_stats = []
             for k, r in enumerate(rows):
                 images, detjac = res.images[r].cpu(), res.detjac[r].cpu()
@@ -929,6 +968,8 @@ class IGGSampleWriter:
                                 detjac=detjac,
                                 zoom=self.zoom,
                                 detjac_range=self.detjac_range,
+                                times=times,
+                                time_unit=unit,
                             )
                         )
                     )
@@ -965,7 +1006,9 @@ class IGGSampleWriter:
             if bands is not None:
                 band = bands[m]
                 if self.save_png:
-                    files.append(str(save_confidence_png(band, folder / "confidence.png", zoom=self.zoom)))
+                    files.append(str(save_confidence_png(
+                        band, folder / "confidence.png", zoom=self.zoom, times=times, time_unit=unit
+                    )))
                 if self.save_nifti:
                     for key in ("mean", "std", "lower", "upper"):
                         files += map(
@@ -1110,7 +1153,6 @@ def evaluate_igg(
     from monai.metrics import SSIMMetric
 
     from monai_igg.data import LongitudinalDataset
-    from monai_igg.data.dataset import build_text
     from monai_igg.engines.sampler import IGGSampler
     from monai_igg.metrics.geodesic_error import geodesic_errors
     from monai_igg.metrics.topology import folding_fraction
@@ -1225,10 +1267,80 @@ def evaluate_igg(
             "sampled_mean": float(np.mean(sampled_resp)),
             "ground_truth_mean": float(np.mean(true_resp)),
             "mean_absolute_error": float(np.mean(np.abs(np.subtract(sampled_resp, true_resp)))),
+            "mean_true_change": float(np.mean(np.abs(np.asarray(true_resp) - 1.0))),
             "spearman_vs_ground_truth": spearman(sampled_resp, true_resp) if len(true_resp) > 1 else None,
         }
 
     # ------------------------------------------------------------------ 3. dose-response
+    ranges = diffusion.training_ranges() if hasattr(diffusion, "training_ranges") else {}
+    dose_report = evaluate_dose_response(
+        sampler, items, task=task, text_encoder=text_encoder, datalist=datalist, dose_covariate=dose_covariate,
+        dose_values=dose_values, dose_groups=dose_groups, dose_region=dose_region, dose_samples=dose_samples,
+        max_templates=max_templates, seed=seed, training_range=ranges.get(dose_covariate),
+        plot_path=out_dir / "dose_response.png" if plot else None, **kw,
+    )
+    report["dose_response"] = dose_report
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
+    (out_dir / "report.md").write_text(_markdown(report))
+    logger.info(f"IGG evaluation report written to {out_dir / 'report.md'}")
+    return report
+
+
+def evaluate_dose_response(
+    sampler: Any,
+    items: Sequence[Mapping[str, Any]],
+    task: str = "brain",
+    text_encoder: Any = None,
+    datalist: PathLike | None = None,
+    dose_covariate: str = "interval_years",
+    dose_values: Sequence[float] = (0.5, 1.0, 2.0, 3.0, 4.0, 5.0),
+    dose_groups: Mapping[str, Sequence[Any]] | None = None,
+    dose_region: str = "ventricles",
+    dose_samples: int = 4,
+    max_templates: int | None = None,
+    seed: int = 0,
+    training_range: Sequence[float] | None = None,
+    plot_path: PathLike | None = None,
+    **sample_kwargs: Any,
+) -> dict[str, Any]:
+    """Dose-response of a sampler: does the generated change follow the requested covariate?
+
+    For each template (one per subject of ``items``), each group value (e.g. diagnosis CN / AD) and each
+    value of ``dose_covariate``, ``dose_samples`` sequences are sampled with that instruction; the response
+    is the weighted mean DetJac of ``phi_1`` over the template's ``dose_region`` map. When ``datalist`` is a
+    simulated cohort that saved each subject's progression, every cell also gets its true response
+    (:func:`monai_igg.data.simulate.ground_truth_response`).
+
+    Args:
+        sampler: an :class:`~monai_igg.engines.sampler.IGGSampler` (anything with its ``sample`` and
+            ``diffusion``).
+        items: loaded datalist items (``source`` image, covariates, region maps).
+        task: ``"brain"`` or ``"plant"``.
+        text_encoder: None: the instructions are the null text (covariates still apply).
+        datalist: the datalist file, for the ground truth of simulated cohorts.
+        dose_covariate, dose_values: the covariate varied and its values.
+        dose_groups: ``{covariate: [values]}`` of one grouping covariate (the last group is compared
+            with the first).
+        dose_region: ``"ventricles"`` (brain) or ``"foreground"`` (plant).
+        dose_samples: samples per cell.
+        max_templates: use the first N templates.
+        seed: sampling seed.
+        training_range: the dose covariate's training range (shown in the plot and the report).
+        plot_path: where to write the dose-response plot (None: no plot).
+        sample_kwargs: passed to ``sampler.sample`` (scales, steps, batch size).
+
+    Returns:
+        the ``dose_response`` section of the evaluation report (per group Spearman rho of response vs
+        dose, per-value means and spread, last-above-first fraction, ground truth when known, the cells).
+
+    Raises:
+        ValueError: more than one grouping covariate.
+    """
+    from monai_igg.data.dataset import build_text
+
+    device = sampler.device
+    plain = lambda x: (x.as_tensor() if hasattr(x, "as_tensor") else x).to(device, torch.float32)  # noqa: E731
+    keys = _COVARIATE_KEYS[task]
     templates: dict[str, dict] = {}
     for item in items:
         templates.setdefault(str(item.get("subject")), item)
@@ -1269,17 +1381,30 @@ def evaluate_igg(
         "group_key": g_key,
         "groups": {},
     }
+    if training_range is not None:
+        dose_report["training_range"] = [float(x) for x in training_range]
     if cells:
         gen = torch.Generator(device=device).manual_seed(seed + 1)
-        if getattr(diffusion, "covariate_embedding", None) is None:
+        if getattr(sampler.diffusion, "covariate_embedding", None) is None:
             c_cov = None
         res_d = sampler.sample(
-            torch.stack(c_src), c_txt, c_cov, num_samples=dose_samples, generator=gen, **kw
+            torch.stack(c_src), c_txt, c_cov, num_samples=dose_samples, generator=gen, **sample_kwargs
         )
         regions = torch.stack(c_reg)[res_d.template_index]
         resp = region_expansion(res_d.detjac[:, -1], regions).reshape(len(cells), dose_samples).mean(1).cpu()
         for c, r in zip(cells, resp.tolist()):
             c["response"] = r
+        truth = _counterfactual_truth(datalist, tmpl_items, cells, g_key, dose_covariate, dose_region, task)
+        if truth is not None:
+            for c, t in zip(cells, truth):
+                c["ground_truth"] = t
+            err = [abs(c["response"] - c["ground_truth"]) for c in cells]
+            change = [abs(c["ground_truth"] - 1.0) for c in cells]
+            dose_report["ground_truth"] = {
+                "mean_absolute_error": float(np.mean(err)),
+                "mean_true_change": float(np.mean(change)),
+                "spearman_vs_ground_truth": spearman([c["response"] for c in cells], truth),
+            }
         for g in g_values:
             sel = [c for c in cells if c["group"] == g]
             doses = [c["dose"] for c in sel]
@@ -1291,7 +1416,14 @@ def evaluate_igg(
                 "spearman": spearman(doses, vals) if len(set(doses)) > 1 else None,
                 "spearman_of_means": spearman(list(dose_values), means) if len(dose_values) > 1 else None,
                 "mean_response_per_value": means,
+                "std_response_per_value": [
+                    float(np.std([c["response"] for c in sel if c["dose"] == float(d)])) for d in dose_values
+                ],
             }
+            if all("ground_truth" in c for c in sel):
+                dose_report["groups"][str(g) if g is not None else "all"]["ground_truth_per_value"] = [
+                    float(np.mean([c["ground_truth"] for c in sel if c["dose"] == float(d)])) for d in dose_values
+                ]
         if g_key is not None and len(g_values) > 1:
             lo, hi = g_values[0], g_values[-1]
             table = {(c["template"], c["dose"], c["group"]): c["response"] for c in cells}
@@ -1301,30 +1433,139 @@ def evaluate_igg(
             dose_report["last_group_above_first_fraction"] = float(np.mean([a > b for a, b in pairs]))
             dose_report["compared_groups"] = [str(lo), str(hi)]
         dose_report["cells"] = cells
-        if plot:
-            _plot_dose(dose_report, out_dir / "dose_response.png")
-    report["dose_response"] = dose_report
-    (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
-    (out_dir / "report.md").write_text(_markdown(report))
-    logger.info(f"IGG evaluation report written to {out_dir / 'report.md'}")
-    return report
+        if plot_path is not None:
+            _plot_dose(dose_report, Path(plot_path))
+    return dose_report
 
 
 def _plot_dose(dose: Mapping[str, Any], path: Path) -> None:
+    """Response against the dose per group: sampled mean +- std over templates, and the ground truth."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(4.2, 3.2), dpi=120)
+    fig = Figure(figsize=(5.6, 4.0), dpi=120)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    for name, g in dose["groups"].items():
-        ax.plot(dose["values"], g["mean_response_per_value"], marker="o", label=name)
-    ax.set_xlabel(dose["covariate"])
-    ax.set_ylabel(f"mean DetJac in {dose['region']}")
+    colours = ["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"]
+    x = np.asarray(dose["values"], dtype=float)
+    for k, (name, g) in enumerate(dose["groups"].items()):
+        col = colours[k % len(colours)]
+        mean = np.asarray(g["mean_response_per_value"])
+        std = np.asarray(g.get("std_response_per_value") or np.zeros_like(mean))
+        ax.plot(x, mean, marker="o", color=col, label=f"{name}: IGG samples (mean over templates)")
+        ax.fill_between(x, mean - std, mean + std, color=col, alpha=0.15, linewidth=0)
+        if g.get("ground_truth_per_value"):
+            ax.plot(x, g["ground_truth_per_value"], linestyle="--", color=col, label=f"{name}: ground truth")
+    ax.axhline(1.0, color="0.6", linewidth=0.8)
+    unit = {"interval_years": "interval (years)", "interval_hours": "interval (hours)"}.get(
+        dose["covariate"], dose["covariate"]
+    )
+    ax.set_xlabel(unit)
+    ax.set_ylabel(f"{dose['region']} volume ratio (mean DetJac of phi_1)")
+    title = f"Dose-response on {dose['templates']} held-out templates"
+    rng = dose.get("training_range")
+    if rng:
+        ax.axvspan(rng[1], max(rng[1], float(x.max())), color="0.9", zorder=0)
+        title += f"\n(shaded: beyond the training range {rng[0]:g}-{rng[1]:g})"
+    ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     fig.savefig(path, format="png")
+
+
+def _counterfactual_truth(
+    datalist: PathLike,
+    templates: Sequence[Mapping[str, Any]],
+    cells: Sequence[Mapping[str, Any]],
+    group_key: str | None,
+    dose_covariate: str,
+    region: str,
+    task: str,
+) -> list[float] | None:
+    """True response of each dose cell when the datalist is a simulated cohort with saved progressions."""
+    from monai_igg.data.io import load_field
+    from monai_igg.data.simulate import ground_truth_response
+
+    if datalist is None or task != "brain" or dose_covariate != "interval_years" or group_key not in (
+        None, "diagnosis"
+    ):
+        return None
+    doc = json.loads(Path(datalist).read_text())
+    params, voxel_mm = doc.get("params"), doc.get("voxel_mm")
+    if not params or voxel_mm is None or not all(isinstance(t.get("progression"), str) for t in templates):
+        return None
+    directions = [load_field(t["progression"]) for t in templates]
+    out = []
+    for c in cells:
+        t = templates[c["template"]]
+        d = directions[c["template"]]
+        d = d.as_tensor() if hasattr(d, "as_tensor") else d
+        out.append(
+            ground_truth_response(
+                d, _region(t, region, task, "source"), params, float(voxel_mm),
+                diagnosis=str(c["group"] if group_key else t["diagnosis"]), age=float(t["age"]),
+                interval_years=float(c["dose"]),
+            )
+        )
+    return out
+
+
+def report_summary(report: Mapping[str, Any], report_path: PathLike | None = None) -> str:
+    """A few lines a person reads at the end of the main job: what the model learned, and where the report is.
+
+    Args:
+        report: as returned by :func:`evaluate_igg`.
+        report_path: the ``report.md`` file to point at.
+
+    Returns:
+        the summary text (also what the bundle's ``evaluate`` run prints).
+    """
+    g, gen, d = report["geodesic"], report["generation"], report["dose_response"]
+    lines = ["IGG main-job summary (held-out pairs: " + str(report["pairs"]) + ")"]
+    for name, grp in d.get("groups", {}).items():
+        rho = grp.get("spearman")
+        means = ", ".join(f"{v:.3f}" for v in grp["mean_response_per_value"])
+        lines.append(
+            f"  dose-response {name}: Spearman rho {rho:.2f} ({d['covariate']} {d['values']} -> {means})"
+            if rho is not None else f"  dose-response {name}: n/a"
+        )
+    if "last_group_above_first_fraction" in d:
+        lo, hi = d["compared_groups"]
+        lines.append(f"  {hi} > {lo} at equal {d['covariate']}: {100 * d['last_group_above_first_fraction']:.0f} %")
+    gt = d.get("ground_truth")
+    if gt:
+        lines.append(
+            f"  dose cells vs ground truth: Spearman {gt['spearman_vs_ground_truth']:.2f}, "
+            f"MAE {gt['mean_absolute_error']:.3f} (mean true change {gt['mean_true_change']:.3f})"
+        )
+    rr = gen.get("region_response")
+    if rr and rr.get("spearman_vs_ground_truth") is not None:
+        lines.append(
+            f"  sampled vs true {rr['region']} change on the real pairs: Spearman {rr['spearman_vs_ground_truth']:.2f},"
+            f" MAE {rr['mean_absolute_error']:.3f} (mean true change {rr['mean_true_change']:.3f})"
+        )
+    v0 = g.get("v0_relative_l2_vs_ground_truth")
+    if v0 is not None:
+        lines.append(f"  learned v0 vs ground-truth v0: relative L2 {v0:.2f}")
+    lines.append(
+        f"  folding: {100 * gen['fraction_samples_without_folding']:.1f} % of samples fold-free "
+        f"(DetJac {gen['detjac_min']:.3f}..{gen['detjac_max']:.3f})"
+    )
+    lines.append(
+        f"  SSIM of the mean sample vs follow-up {gen['ssim_mean_sample']:.4f} "
+        f"(template alone {gen['ssim_template']:.4f})"
+    )
+    if report_path is not None:
+        lines.append(f"  report: {report_path}")
+    return "\n".join(lines)
+
+
+def print_report_summary(report: Mapping[str, Any], output_dir: PathLike) -> str:
+    """Print :func:`report_summary` (pointing at ``output_dir/report.md``) and return it."""
+    text = report_summary(report, Path(output_dir) / "report.md")
+    print(text, flush=True)
+    return text
 
 
 def _markdown(r: Mapping[str, Any]) -> str:
@@ -1384,6 +1625,11 @@ def _markdown(r: Mapping[str, Any]) -> str:
                 + " | ".join(_fmt(x) for x in grp["mean_response_per_value"])
                 + " |"
             )
+        for name, grp in d["groups"].items():
+            if grp.get("ground_truth_per_value"):
+                lines.append(
+                    f"| {name}, ground truth | | | " + " | ".join(_fmt(x) for x in grp["ground_truth_per_value"]) + " |"
+                )
         if "last_group_above_first_fraction" in d:
             lo, hi = d["compared_groups"]
             lines += [
@@ -1391,6 +1637,16 @@ def _markdown(r: Mapping[str, Any]) -> str:
                 f"- {hi} above {lo} at equal {d['covariate']}: "
                 f"{100 * d['last_group_above_first_fraction']:.0f} % of (template, value) cells",
             ]
+        gt = d.get("ground_truth")
+        if gt:
+            lines.append(
+                f"- every (template, group, value) cell against its simulated ground truth: Spearman "
+                f"{_fmt(gt['spearman_vs_ground_truth'])}, MAE {_fmt(gt['mean_absolute_error'])} "
+                f"(mean true change {_fmt(gt['mean_true_change'])})"
+            )
+        if d.get("training_range"):
+            lo_r, hi_r = d["training_range"]
+            lines.append(f"- {d['covariate']} seen in training: {lo_r:g} .. {hi_r:g}")
     else:
         lines.append("No template with a region map: dose-response skipped.")
     return "\n".join(lines) + "\n"

@@ -143,6 +143,9 @@ class IGGSampler:
             prediction's error by ``sqrt(alpha_bar) ~ 1e-4`` and unclipped samples explode. The value is
             written into the scheduler's ``clip_sample`` / ``clip_sample_values``.
         clip_margin: margin of ``"auto"`` clipping.
+        parse_instructions: fill the covariates that a call does not give from its instruction texts with
+            :func:`monai_igg.transforms.parse_instruction` (explicit covariates win); with ``False`` only the
+            text pathway carries what a typed instruction says.
 
     Raises:
         ValueError: autoencoder and diffusion that do not fit together (latent size, channels, frames),
@@ -152,7 +155,8 @@ class IGGSampler:
     def __init__(self, autoencoder: torch.nn.Module, diffusion: torch.nn.Module,
                  text_encoder: TextEncoder | None = None, scheduler: Any = None,
                  device: torch.device | str | None = None, progress: bool = True, eta: float = 0.0,
-                 clip_latents: float | str | None = "auto", clip_margin: float = 1.25) -> None:
+                 clip_latents: float | str | None = "auto", clip_margin: float = 1.25,
+                 parse_instructions: bool = True) -> None:
         if isinstance(diffusion, ExponentialMovingAverage):
             diffusion = diffusion.module
         self.diffusion = diffusion
@@ -163,6 +167,7 @@ class IGGSampler:
         self.device = torch.device(device)
         self.progress = progress
         self.eta = float(eta)
+        self.parse_instructions = bool(parse_instructions)
         if scheduler is None:
             scheduler = build_scheduler("ddim", diffusion.num_train_timesteps, diffusion.schedule,
                                         prediction_type=diffusion.prediction_type)
@@ -259,13 +264,57 @@ class IGGSampler:
             )
         return emb.to(self.device)
 
-    def _covariates(self, covariates: Any, num_templates: int) -> torch.Tensor | None:
+    def _covariates(self, covariates: Any, num_templates: int, texts: Any = None) -> torch.Tensor | None:
         emb = self.diffusion.covariate_embedding
         if emb is None:
             if covariates is not None:
                 raise ValueError("covariates given but the diffusion model has no covariate tokens.")
             return None
-        return emb.to_tensor(covariates, num_templates, device=self.device)
+        cov = emb.to_tensor(covariates, num_templates, device=self.device)
+        missing = torch.isnan(cov).any(1)
+        if self.parse_instructions and texts is not None and not isinstance(texts, TextEmbedding) and missing.any():
+            parsed = self._parsed_covariates(texts, num_templates, emb, missing)
+            cov = torch.where(torch.isnan(cov), parsed, cov)  # explicit covariates win
+        self._warn_out_of_range(cov)
+        return cov
+
+    def _parsed_covariates(self, texts: Any, num_templates: int, emb: Any, rows_needed: torch.Tensor) -> torch.Tensor:
+        """``(M, K)`` covariates read from the instruction texts of ``rows_needed`` (NaN where nothing is read)."""
+        from monai_igg.transforms.instruction_parser import parse_instruction
+
+        names = {s.name for s in emb.specs}
+        task = "plant" if "interval_hours" in names and "interval_years" not in names else "brain"
+        diagnosis = next((s for s in emb.specs if s.name == "diagnosis"), None)
+        labels = tuple(diagnosis.categories) if diagnosis is not None else ("CN", "MCI", "AD")
+        texts = [texts] * num_templates if isinstance(texts, str) else list(texts)
+        rows = []
+        for t, needed in zip(texts, rows_needed.tolist()):
+            found = parse_instruction(str(t), task=task, diagnosis_labels=labels) if t and needed else {}
+            rows.append({k: v for k, v in found.items() if k in names})
+        return emb.to_tensor(rows, num_templates, device=self.device)
+
+    def _warn_out_of_range(self, cov: torch.Tensor) -> None:
+        """Warn, naming the training range, when a continuous covariate lies outside it by more than 5 % of its
+        width (extrapolation)."""
+        ranges = self.diffusion.training_ranges() if hasattr(self.diffusion, "training_ranges") else {}
+        specs = self.diffusion.covariate_embedding.specs
+        for j, spec in enumerate(specs):
+            if spec.name not in ranges:
+                continue
+            lo, hi = ranges[spec.name]
+            col = cov[:, j]
+            col = col[~torch.isnan(col)]
+            # 5 % of the range as slack: the training values are a sample of the range that was intended
+            tol = 0.05 * (hi - lo) + 1e-6
+            outside = col[(col < lo - tol) | (col > hi + tol)]
+            if outside.numel():
+                values = sorted({round(float(v), 3) for v in outside.tolist()})
+                warnings.warn(
+                    f"covariate {spec.name!r} = {values} lies outside the range the model was trained on "
+                    f"[{lo:g}, {hi:g}]: the sample extrapolates and may not follow the instruction.",
+                    UserWarning,
+                    stacklevel=4,
+                )
 
     # ------------------------------------------------------------------ core
     @torch.no_grad()
@@ -310,7 +359,7 @@ class IGGSampler:
         templates = self._templates(template)
         m = templates.shape[0]
         emb = self._texts(texts, m)
-        cov = self._covariates(covariates, m)
+        cov = self._covariates(covariates, m, texts)
         self.diffusion.eval()
         self.autoencoder.eval()
         cond = self.diffusion.template_condition(templates)

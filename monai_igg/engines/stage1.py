@@ -27,6 +27,7 @@ Batches are dictionaries with ``"source"`` and ``"target"`` images ``(B, C, *S)`
 from __future__ import annotations
 
 import logging
+import math
 import operator
 import os
 import re
@@ -40,6 +41,7 @@ from monai.handlers import (
     CheckpointLoader,
     CheckpointSaver,
     IgniteMetricHandler,
+    LrScheduleHandler,
     StatsHandler,
     TensorBoardStatsHandler,
     ValidationHandler,
@@ -123,6 +125,15 @@ class Stage1Schedule:
     def as_list(self) -> list[list]:
         return [[n, e] for n, e in self.stages]
 
+    def progress_in_stage(self, epoch_fraction: float) -> float:
+        """Fraction (0..1) of its stage that has passed at ``epoch_fraction`` epochs (0-based, fractional)."""
+        start = 0
+        for _, epochs in self.stages:
+            if epoch_fraction < start + epochs:
+                return (epoch_fraction - start) / epochs
+            start += epochs
+        return 1.0
+
     def __repr__(self) -> str:
         return f"Stage1Schedule({self.stages})"
 
@@ -202,6 +213,11 @@ class Stage1Trainer(SupervisedTrainer):
             propagator is trained by the geodesic term only) or ``"latent"`` (the learned path; it
             lets registration bend the learned path away from the geodesic).
         prepare_batch: default :class:`PairPrepareBatch`.
+        identity_fraction: in stages with an image term, append ``ceil(identity_fraction * B)`` pairs
+            ``(s, s)`` of the batch's own sources. Their registration optimum is ``v0 = 0`` exactly, so they
+            teach the amortised map ``E, D`` to return no velocity for no change; without them it kept an
+            offset (``|v0(s, s)|`` about 3 voxels on the 64^2 quick cohort) that dominated the error of
+            small changes.
         epoch_length, non_blocking, train_handlers, key_train_metric, additional_metrics,
             event_names, event_to_attr, to_kwargs: as for ``SupervisedTrainer``.
 
@@ -220,6 +236,7 @@ class Stage1Trainer(SupervisedTrainer):
         shooting_method: str = "rk4",
         joint_registration: str = "numerical",
         prepare_batch: Optional[Callable] = None,
+        identity_fraction: float = 0.0,
         epoch_length: Optional[int] = None,
         non_blocking: bool = False,
         train_handlers: Optional[Sequence] = None,
@@ -234,6 +251,9 @@ class Stage1Trainer(SupervisedTrainer):
         _unwrap(network)
         if joint_registration not in ("numerical", "latent"):
             raise ValueError(f"joint_registration must be 'numerical' or 'latent', got {joint_registration!r}.")
+        if not 0.0 <= identity_fraction <= 1.0:
+            raise ValueError(f"identity_fraction must be in [0, 1], got {identity_fraction}.")
+        self.identity_fraction = float(identity_fraction)
         self.schedule = schedule if isinstance(schedule, Stage1Schedule) else Stage1Schedule(schedule)
         self.shooting_method = shooting_method
         self.joint_registration = joint_registration
@@ -273,6 +293,9 @@ class Stage1Trainer(SupervisedTrainer):
             raise ValueError("Must provide batch data for current iteration.")
         source, target = engine.prepare_batch(batchdata, engine.state.device, engine.non_blocking, **engine.to_kwargs)
         stage = engine.state.stage
+        if self.identity_fraction > 0 and stage != "propagator":
+            k = math.ceil(self.identity_fraction * source.shape[0])
+            source, target = torch.cat([source, source[:k]]), torch.cat([target, source[:k]])
         engine.network.train()
         engine.optimizer.zero_grad(set_to_none=True)
         if stage == "autoencoder":
@@ -471,6 +494,9 @@ def build_stage1_trainer(
     joint_registration: str = "numerical",
     lr: float = 5e-4,
     weight_decay: float = 1e-4,
+    lr_schedule: Optional[str] = None,
+    lr_min_factor: float = 0.05,
+    identity_fraction: float = 0.0,
     optimizer: Optional[torch.optim.Optimizer] = None,
     val_loader: Optional[Iterable] = None,
     val_interval: int = 1,
@@ -501,6 +527,13 @@ def build_stage1_trainer(
         joint_registration: see :class:`Stage1Trainer`.
         lr, weight_decay: Adam hyper-parameters (paper: 5e-4, 1e-4), used if ``optimizer`` is None;
             the weight decay is decoupled (``torch.optim.AdamW``), see the comment in the code.
+        lr_schedule: ``None`` (constant learning rate) or ``"cosine_per_stage"``: within every stage of the
+            schedule the learning rate falls from ``lr`` to ``lr_min_factor * lr`` along a half cosine (and
+            restarts with the next stage), so that each stage ends converged rather than at the noise
+            level of its largest steps (the amortised registration's invisible velocity components shrink
+            only with small steps); per iteration, through MONAI's ``LrScheduleHandler``.
+        lr_min_factor: final learning rate of a stage, as a fraction of ``lr``.
+        identity_fraction: identity pairs ``(s, s)`` appended per batch; see :class:`Stage1Trainer`.
         optimizer: optional optimiser over ``network.parameters()``.
         val_loader: optional validation loader; runs :func:`build_stage1_evaluator` every
             ``val_interval`` epochs (``ValidationHandler``); the evaluator is ``trainer.evaluator``.
@@ -545,6 +578,23 @@ def build_stage1_trainer(
     prepare = PairPrepareBatch(source_key, target_key)
 
     handlers: list = []
+    lr_scheduler = None
+    if lr_schedule is not None:
+        if lr_schedule != "cosine_per_stage":
+            raise ValueError(f"lr_schedule must be None or 'cosine_per_stage', got {lr_schedule!r}.")
+        if not 0.0 < lr_min_factor <= 1.0:
+            raise ValueError(f"lr_min_factor must be in (0, 1], got {lr_min_factor}.")
+        try:
+            iters_per_epoch = len(train_loader)  # type: ignore[arg-type]
+        except TypeError as e:
+            raise ValueError("lr_schedule needs a train_loader with a length (iterations per epoch).") from e
+
+        def _factor(step: int) -> float:
+            frac = sched.progress_in_stage(step / max(iters_per_epoch, 1))
+            return lr_min_factor + (1.0 - lr_min_factor) * 0.5 * (1.0 + math.cos(math.pi * frac))
+
+        lr_scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _factor)
+        handlers.append(LrScheduleHandler(lr_scheduler, print_lr=False, epoch_level=False))
     evaluator = None
     if val_loader is not None:
         evaluator = build_stage1_evaluator(
@@ -573,12 +623,16 @@ def build_stage1_trainer(
     if resume_from is not None:
         # "config" first: a checkpoint of another architecture fails with a clear ValueError
         load_dict.update({"config": ModelConfig(net), "network": net, "optimizer": optimizer})
+        if lr_scheduler is not None:
+            load_dict["lr_scheduler"] = lr_scheduler
         # First handler: it must run before anything else at STARTED and before the first epoch
         # sets the stage; the trainer joins load_dict once it exists (the loader keeps a reference).
         handlers.insert(0, CheckpointLoader(load_path=str(resume_from), load_dict=load_dict, map_location=device))
         logging.getLogger("Stage1Trainer").info(f"resuming from {resume_from}")
     if checkpoint_dir is not None:
         save_dict = {"network": net, "optimizer": optimizer, "config": ModelConfig(net)}
+        if lr_scheduler is not None:
+            save_dict["lr_scheduler"] = lr_scheduler
         # The trainer itself is added once it exists (below); CheckpointSaver only reads save_dict on save.
         saver = CheckpointSaver(
             save_dir=str(checkpoint_dir), save_dict=save_dict, save_interval=checkpoint_interval,
@@ -598,6 +652,7 @@ def build_stage1_trainer(
         shooting_method=shooting_method,
         joint_registration=joint_registration,
         prepare_batch=prepare,
+        identity_fraction=identity_fraction,
         train_handlers=handlers,
     )
     trainer.evaluator = evaluator

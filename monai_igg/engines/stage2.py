@@ -587,7 +587,10 @@ def build_stage2_trainer(
     if fit_normalization and not bool(core.normalization_fitted):
         if not isinstance(train_data, LatentDataset):
             raise ValueError("fit_normalization needs train_data as a LatentDataset (or fit it beforehand).")
-        core.fit_normalization(train_data.latents.to(device), train_data.templates.to(device))
+        core.fit_normalization(
+            train_data.latents.to(device), train_data.templates.to(device),
+            covariates=None if train_data.covariates is None else train_data.covariates.to(device),
+        )
     loader = train_data if isinstance(train_data, DataLoader) else DataLoader(
         train_data, batch_size=batch_size, shuffle=True, num_workers=num_workers
     )

@@ -5,20 +5,24 @@ PNGs and GIFs use PIL only. Intensities are scaled with one ``(vmin, vmax)`` for
 (default: its min / max) so that frames are comparable. DetJac maps use a diverging map on
 ``log(J)`` (blue: shrinkage, white: no change, red: expansion, clipped at ``detjac_range``) and paint
 folded voxels (``J <= 0``) black. 3D volumes are shown through one slice (``slice_axis``,
-``slice_index``; default the central slice of the last axis).
+``slice_index``; default the central slice of the last axis). PNG figures explain themselves: columns carry
+the frame times, rows their content, heat-map rows a colour bar with numbers, and a legend below names the
+colours, the intensity window and the slice (text in matplotlib's bundled DejaVu Sans, drawn by PIL).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from PIL import Image, ImageDraw
+from PIL import Image, ImageDraw, ImageFont
 
 __all__ = [
     "save_sequence_nifti",
@@ -123,6 +127,16 @@ def _slice(x: np.ndarray, spatial: int, slice_axis: int, slice_index: int | None
     return np.take(x, idx, axis=axis)
 
 
+def _slice_note(x: np.ndarray, spatial: int, slice_axis: int, slice_index: int | None) -> list[str]:
+    """Legend line naming the slice :func:`_slice` takes (none for 2D)."""
+    if spatial == 2:
+        return []
+    axis = slice_axis % 3
+    size = x.shape[x.ndim - 3 + axis]
+    idx = size // 2 if slice_index is None else int(slice_index) % size
+    return [f"3D volume: slice {idx} of {size} along spatial axis {axis}."]
+
+
 def _gray(img: np.ndarray, vmin: float, vmax: float) -> np.ndarray:
     """``(C, H, W)`` -> uint8 RGB ``(H, W, 3)`` (first channel; 3 channels shown as RGB)."""
     scale = vmax - vmin if vmax > vmin else 1.0
@@ -154,6 +168,7 @@ def _heat(x: np.ndarray, vmax: float) -> np.ndarray:
 
 def _grid(tiles: Sequence[Sequence[np.ndarray]], zoom: int, gap: int = 2,
           labels: Sequence[str] | None = None) -> Image.Image:
+    """The bare tile grid (``labels=False`` in the figure writers)."""
     rows, cols = len(tiles), max(len(r) for r in tiles)
     h, w = tiles[0][0].shape[:2]
     h, w = h * zoom, w * zoom
@@ -170,6 +185,208 @@ def _grid(tiles: Sequence[Sequence[np.ndarray]], zoom: int, gap: int = 2,
     return canvas
 
 
+# --------------------------------------------------------------------------- annotated figures (PIL)
+_GAP, _PAD, _LINE_SPACING = 2, 4, 2
+_INK, _OUTLINE, _FRAME, _PAPER = (0, 0, 0), (96, 96, 96), (200, 200, 200), (255, 255, 255)
+_MIN_FOOTER_WIDTH = 260
+_MEASURE = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+
+
+@functools.lru_cache(maxsize=8)
+def _font(size: int) -> Any:
+    """A TrueType font of ``size`` pixels.
+
+    matplotlib (a dependency) ships DejaVu Sans, so figures look the same on every machine; PIL's default
+    font is the fallback (scalable from Pillow 10.1, a fixed small bitmap before).
+    """
+    try:
+        import matplotlib
+
+        return ImageFont.truetype(str(Path(matplotlib.get_data_path()) / "fonts" / "ttf" / "DejaVuSans.ttf"), size)
+    except (ImportError, OSError):
+        pass
+    try:
+        return ImageFont.load_default(size=size)
+    except TypeError:
+        return ImageFont.load_default()
+
+
+def _bbox(text: str, font: Any) -> tuple[int, int, int, int]:
+    return tuple(int(v) for v in _MEASURE.multiline_textbbox((0, 0), text, font=font, spacing=_LINE_SPACING))
+
+
+def _text_wh(text: str, font: Any) -> tuple[int, int]:
+    if not text:
+        return 0, 0
+    x0, y0, x1, y1 = _bbox(text, font)
+    return x1 - min(x0, 0), y1 - min(y0, 0)
+
+
+def _draw_text(draw: ImageDraw.ImageDraw, text: str, font: Any, x: float, y: float, align: str = "left",
+               valign: str = "top") -> None:
+    """Draw ``text`` with its ink box left/centre-aligned at ``x`` and top/centre-aligned at ``y``.
+
+    Positions come from the ink box rather than PIL anchors, which bitmap fonts do not support.
+    """
+    x0, y0, x1, y1 = _bbox(text, font)
+    dx = x - x0 if align == "left" else x - (x0 + x1) / 2
+    dy = y - y0 if valign == "top" else y - (y0 + y1) / 2
+    draw.multiline_text((round(dx), round(dy)), text, font=font, fill=_INK, spacing=_LINE_SPACING)
+
+
+def _wrap(text: str, font: Any, width: int) -> list[str]:
+    lines: list[str] = []
+    for paragraph in text.split("\n"):
+        line = ""
+        for word in paragraph.split():
+            cand = f"{line} {word}" if line else word
+            if line and _text_wh(cand, font)[0] > width:
+                lines.append(line)
+                line = word
+            else:
+                line = cand
+        lines.append(line)
+    return lines
+
+
+def _fmt_num(v: float) -> str:
+    """Short tick / time label: 3 significant digits, no exponent for large values (hours)."""
+    return f"{v:.0f}" if abs(v) >= 1000 else f"{v:.3g}"
+
+
+@dataclass
+class _ColorBar:
+    """A vertical colour bar beside one row.
+
+    Attributes:
+        colors: maps positions ``u`` in ``[0, 1]`` (``(n,)``, 0 = bottom) to uint8 RGB ``(n, 3)``.
+        ticks: ``(u, label)`` in priority order; lower-priority ticks that would overlap are dropped.
+    """
+
+    colors: Callable[[np.ndarray], np.ndarray]
+    ticks: list[tuple[float, str]]
+
+
+@dataclass
+class _Row:
+    tiles: list[np.ndarray]
+    label: str
+    bar: _ColorBar | None = None
+
+
+def _detjac_bar(detjac_range: tuple[float, float]) -> _ColorBar:
+    """The colour bar of :func:`detjac_colormap`: log-spaced from ``low`` (bottom) to ``high`` (top)."""
+    lo, hi = float(detjac_range[0]), float(detjac_range[1])
+    detjac_colormap(np.ones(1), (lo, hi))  # same range check as the tiles, before any drawing
+    span = math.log(hi / lo)
+
+    def pos(j: float) -> float:
+        return math.log(j / lo) / span
+
+    # powers of two between the ends: "nice" values on a log axis, nearest to 1 first
+    k0, k1 = math.ceil(math.log2(lo)), math.floor(math.log2(hi))
+    inner = sorted((2.0**k for k in range(k0, k1 + 1) if lo < 2.0**k < hi and k != 0), key=lambda j: abs(math.log(j)))
+    ticks = [(pos(j), _fmt_num(j)) for j in (lo, hi, 1.0, *inner)]
+    return _ColorBar(lambda u: detjac_colormap(lo * (hi / lo) ** u, (lo, hi)), ticks)
+
+
+def _heat_bar(vmax: float) -> _ColorBar:
+    """The colour bar of :func:`_heat` on ``[0, vmax]``."""
+    if not vmax > 0:
+        return _ColorBar(lambda u: _heat(np.zeros_like(u), 0.0), [(0.0, "0")])
+    return _ColorBar(lambda u: _heat(u * vmax, vmax), [(0.0, "0"), (1.0, _fmt_num(vmax)), (0.5, _fmt_num(vmax / 2))])
+
+
+def _time_labels(num_frames: int, times: Sequence[float] | None, time_unit: str) -> list[str]:
+    """Column labels ``t=...`` for ``num_frames`` frames.
+
+    Raises:
+        ValueError: ``times`` without exactly one entry per frame.
+    """
+    if times is None:
+        t = num_frames - 1
+        return [f"t={k / t:.2f}" if t else "t=0.00" for k in range(num_frames)]
+    ts = _np(times).reshape(-1)
+    if ts.size != num_frames:
+        raise ValueError(f"times has {ts.size} entries but the sequence has {num_frames} frames (T+1); "
+                         "pass one time per frame.")
+    unit = f" {time_unit}" if time_unit else ""
+    return [f"t={_fmt_num(float(v))}{unit}" for v in ts]
+
+
+def _figure(rows: Sequence[_Row], col_labels: Sequence[str], zoom: int, footer: Sequence[str],
+            font_size: int | None = None) -> Image.Image:
+    """Lay out tiles with column labels on top, row labels on the left, colour bars on the right, footer below.
+
+    Tiles keep their zoomed pixels exactly (nearest up-scaling, no resampling by the layout).
+
+    Args:
+        rows: the rows; every tile is uint8 RGB ``(H, W, 3)`` of one common size.
+        col_labels: one label per column.
+        zoom: integer up-scaling of the tiles.
+        footer: legend paragraphs, wrapped to the figure's width.
+        font_size: text height in pixels (default: from the zoomed tile size).
+
+    Returns:
+        a PIL RGB image.
+    """
+    h, w = (s * zoom for s in rows[0].tiles[0].shape[:2])
+    # text scales with the tiles so that zoomed figures stay balanced; 11 px is the smallest legible size
+    fs = int(font_size) if font_size else int(np.clip(round(min(h, w) / 10), 11, 16))
+    font = _font(fs)
+    line_h = _text_wh("t=0.5Ag", font)[1]
+    cols = max(len(r.tiles) for r in rows)
+
+    col_w = max([w] + [_text_wh(s, font)[0] + 2 * _PAD for s in col_labels])  # labels never overlap
+    header_h = line_h + 2 * _PAD
+    left_w = max(_text_wh(r.label, font)[0] for r in rows) + 2 * _PAD
+    bars = [r.bar for r in rows if r.bar is not None]
+    bar_w = max(10, fs)
+    tick_w = max((_text_wh(s, font)[0] for b in bars for _, s in b.ticks), default=0)
+    legend_w = _PAD + bar_w + 5 + tick_w + _PAD if bars else 0
+    # a colour bar needs room for at least its end and middle ticks
+    row_h = [max(h, _text_wh(r.label, font)[1] + 2 * _PAD, 3 * (line_h + 2) if r.bar else 0) for r in rows]
+    grid_w = cols * (col_w + _GAP) + _GAP
+    content_w = left_w + grid_w + legend_w
+    lines = [ln for text in footer for ln in _wrap(text, font, max(content_w, _MIN_FOOTER_WIDTH) - 2 * _PAD)]
+    width = max([content_w] + [_text_wh(ln, font)[0] + 2 * _PAD for ln in lines])
+    grid_h = sum(rh + _GAP for rh in row_h) + _GAP
+    footer_h = len(lines) * (line_h + _LINE_SPACING) + 2 * _PAD if lines else 0
+    canvas = Image.new("RGB", (width, header_h + grid_h + footer_h), _PAPER)
+    draw = ImageDraw.Draw(canvas)
+
+    for c, text in enumerate(col_labels):
+        _draw_text(draw, text, font, left_w + _GAP + c * (col_w + _GAP) + col_w / 2, _PAD, align="centre")
+    y = header_h + _GAP
+    for r, rh in zip(rows, row_h):
+        _draw_text(draw, r.label, font, _PAD, y + rh / 2, valign="centre")
+        for c, tile in enumerate(r.tiles):
+            im = Image.fromarray(tile).resize((w, h), Image.NEAREST)
+            tx, ty = left_w + _GAP + c * (col_w + _GAP) + (col_w - w) // 2, y + (rh - h) // 2
+            canvas.paste(im, (tx, ty))
+            # a thin frame in the gap: white tiles (J = 1, t = 0) would otherwise merge with the paper
+            draw.rectangle((tx - 1, ty - 1, tx + w, ty + h), outline=_FRAME)
+        if r.bar is not None:
+            x0 = left_w + grid_w + _PAD
+            u = 1.0 - np.arange(rh) / max(rh - 1, 1)  # top row = high end
+            strip = np.repeat(r.bar.colors(u)[:, None, :], bar_w, axis=1)
+            canvas.paste(Image.fromarray(np.ascontiguousarray(strip, dtype=np.uint8)), (x0, y))
+            draw.rectangle((x0 - 1, y - 1, x0 + bar_w, y + rh), outline=_OUTLINE)
+            placed: list[float] = []
+            for pos, text in r.bar.ticks:
+                ty = y + (1.0 - pos) * (rh - 1)
+                if any(abs(ty - p) < line_h + 1 for p in placed):
+                    continue
+                placed.append(ty)
+                draw.line((x0 + bar_w, round(ty), x0 + bar_w + 3, round(ty)), fill=_INK)
+                cy = min(max(ty, y + line_h / 2), y + rh - line_h / 2)  # keep end labels inside the row
+                _draw_text(draw, text, font, x0 + bar_w + 5, cy, valign="centre")
+        y += rh + _GAP
+    for i, ln in enumerate(lines):
+        _draw_text(draw, ln, font, _PAD, header_h + grid_h + _PAD + i * (line_h + _LINE_SPACING))
+    return canvas
+
+
 def _seq_check(images: Any, name: str = "images") -> tuple[np.ndarray, int]:
     x = _np(images)
     if x.ndim not in (4, 5):
@@ -177,40 +394,80 @@ def _seq_check(images: Any, name: str = "images") -> tuple[np.ndarray, int]:
     return x, x.ndim - 2
 
 
+def _window_note(lo: float, hi: float, channels: int) -> str:
+    """Legend line for the intensity rows, naming what :func:`_gray` shows of ``channels``."""
+    shown = "RGB (3 channels)" if channels == 3 else "grey" if channels == 1 else f"grey (channel 0 of {channels})"
+    return f"{shown}: intensity window [{_fmt_num(lo)}, {_fmt_num(hi)}] shared by all frames."
+
+
 def sequence_montage(images: Any, detjac: Any = None, vmin: float | None = None, vmax: float | None = None,
                      detjac_range: tuple[float, float] = (0.5, 2.0), zoom: int = 2, slice_axis: int = -1,
-                     slice_index: int | None = None, labels: bool = True) -> Image.Image:
-    """A montage: frames in the first row, their DetJac maps (if given) in the second.
+                     slice_index: int | None = None, labels: bool = True, times: Sequence[float] | None = None,
+                     time_unit: str = "", font_size: int | None = None) -> Image.Image:
+    """A montage: frames in the first row ("image"), their DetJac maps (if given) in the second ("DetJac").
+
+    With ``labels`` every column is labelled with its frame time, every row with its content, the DetJac
+    row gets a colour bar of :func:`detjac_colormap` on ``detjac_range`` (log scale, ticks at the ends,
+    at 1 and at powers of two that fit) and a legend below explains the colours (black: folded, J <= 0),
+    the intensity window and, for 3D, the slice shown.
 
     Args:
-        images: ``(T+1, C, *S)``; detjac: ``(T+1, 1, *S)`` or ``None``.
+        images: ``(T+1, C, *S)`` with 2 or 3 spatial dims; 3 channels are shown as RGB, otherwise channel 0.
+        detjac: ``(T+1, 1, *S)`` or ``None``.
         vmin, vmax: intensity window (default: the sequence's min / max).
-        detjac_range: DetJac values mapped to full blue / full red.
+        detjac_range: ``(low, high)`` DetJac values mapped to full blue / full red, ``0 < low < 1 < high``.
         zoom: integer up-scaling (nearest) of every tile.
-        slice_axis, slice_index: slice of a 3D volume.
-        labels: write ``t=k/T`` above the columns.
+        slice_axis, slice_index: slice of a 3D volume (default: the central slice of the last axis).
+        labels: annotate (frame times, row names, colour bar, legend); ``False`` gives the bare tile grid.
+        times: ``(T+1,)`` frame times (e.g. years); default ``t = k/T``, the fraction of the time span.
+        time_unit: unit appended to ``times`` (e.g. ``"y"``, ``"h"``).
+        font_size: text height in pixels (default: from the zoomed tile size, 11-16).
 
     Returns:
         a PIL RGB image.
+
+    Raises:
+        ValueError: wrong ranks, ``detjac`` not matching ``images``, ``times`` without ``T+1`` entries or an
+            invalid ``detjac_range``.
     """
     x, sd = _seq_check(images)
+    col_labels = _time_labels(x.shape[0], times, time_unit)
     xs = _slice(x, sd, slice_axis, slice_index)
     lo = float(xs.min()) if vmin is None else vmin
     hi = float(xs.max()) if vmax is None else vmax
-    rows = [[_gray(f, lo, hi) for f in xs]]
+    rows = [_Row([_gray(f, lo, hi) for f in xs], "image")]
     if detjac is not None:
         j, _ = _seq_check(detjac, "detjac")
         if j.shape[0] != x.shape[0] or j.shape[2:] != x.shape[2:]:
             raise ValueError(f"detjac shape {j.shape} does not match images {x.shape}.")
         js = _slice(j, sd, slice_axis, slice_index)
-        rows.append([detjac_colormap(f[0], detjac_range) for f in js])
-    t = x.shape[0] - 1
-    names = [f"t={k}/{t}" for k in range(t + 1)] if labels else None
-    return _grid(rows, zoom, labels=names)
+        rows.append(_Row([detjac_colormap(f[0], detjac_range) for f in js], "DetJac", _detjac_bar(detjac_range)))
+    if not labels:
+        return _grid([r.tiles for r in rows], zoom)
+    footer = []
+    if detjac is not None:
+        dlo, dhi = (_fmt_num(float(v)) for v in detjac_range)
+        footer.append(f"DetJac J (log scale, clipped to [{dlo}, {dhi}]): blue: shrinkage (J<1), white: no change "
+                      "(J=1), red: expansion (J>1); black: folded (J<=0).")
+    footer.append(_window_note(lo, hi, x.shape[1]))
+    if times is None:
+        footer.append("t = k/T: fraction of the sequence's time span.")
+    footer += _slice_note(x, sd, slice_axis, slice_index)
+    return _figure(rows, col_labels, zoom, footer, font_size)
 
 
 def save_montage_png(images: Any, path: str | os.PathLike, detjac: Any = None, **kwargs: Any) -> Path:
-    """Write :func:`sequence_montage` to ``path`` (PNG); returns the path."""
+    """Write :func:`sequence_montage` to ``path`` (PNG).
+
+    Args:
+        images: ``(T+1, C, *S)``.
+        path: the PNG file (its folder is created).
+        detjac: ``(T+1, 1, *S)`` or ``None``.
+        kwargs: :func:`sequence_montage`'s options (``zoom``, ``detjac_range``, ``times``, ``time_unit`` ...).
+
+    Returns:
+        the path.
+    """
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     sequence_montage(images, detjac, **kwargs).save(p)
@@ -235,24 +492,93 @@ def save_gif(images: Any, path: str | os.PathLike, duration_ms: int = 250, loop:
     return p
 
 
+def _band_multiplier(mean: np.ndarray, std: Any, lower: np.ndarray, upper: np.ndarray) -> float | None:
+    """``k`` with ``lower = mean - k std`` and ``upper = mean + k std``, or ``None`` if the band is not of that form.
+
+    Read from the data rather than assumed, so that the labels stay true for bands built another way.
+    """
+    if std is None:
+        return None
+    s = _np(std)
+    if s.shape != mean.shape or lower.shape != mean.shape or upper.shape != mean.shape:
+        return None
+    ss = float((s.astype(np.float64) ** 2).sum())
+    if not ss > 0:
+        return None
+    below, above = (mean - lower).astype(np.float64), (upper - mean).astype(np.float64)
+    k_lo, k_up = float((below * s).sum() / ss), float((above * s).sum() / ss)
+    # float32 rounding of mean -/+ k std is relative to |mean|, hence the second tolerance term
+    tol = 1e-3 * abs(k_lo) * float(np.abs(s).max()) + 1e-5 * float(np.abs(mean).max()) + 1e-12
+    if not (k_lo > 0 and abs(k_lo - k_up) <= 1e-3 * k_lo):
+        return None
+    if float(np.abs(below - k_lo * s).max()) > tol or float(np.abs(above - k_lo * s).max()) > tol:
+        return None
+    return k_lo
+
+
+def _confidence_row_labels(k: float | None) -> list[str]:
+    """Row labels (LB, mean, UB, band width) for a band ``mean -/+ k std`` (``k=None``: unknown form)."""
+    if k is None:
+        return ["lower bound (LB)", "mean", "upper bound (UB)", "band width\nUB - LB"]
+    ks, k2 = _fmt_num(k), _fmt_num(2 * k)
+    return [f"lower bound (LB)\nmean - {ks} std", "mean", f"upper bound (UB)\nmean + {ks} std",
+            f"band width\nUB - LB = {k2} std"]
+
+
 def save_confidence_png(band: Any, path: str | os.PathLike, zoom: int = 2, slice_axis: int = -1,
                         slice_index: int | None = None, vmin: float | None = None,
-                        vmax: float | None = None) -> Path:
-    """Confidence maps of :class:`~monai_igg.engines.sampler.ConfidenceBand`: rows lower bound (LB),
-    mean, upper bound (UB) in grey and the band width UB - LB (CI) as a heat map, one column per frame.
+                        vmax: float | None = None, labels: bool = True, times: Sequence[float] | None = None,
+                        time_unit: str = "", font_size: int | None = None) -> Path:
+    """Confidence maps of a :class:`~monai_igg.engines.sampler.ConfidenceBand`, one column per frame.
+
+    Rows: lower bound (LB), mean, upper bound (UB) in grey (one intensity window, default the mean's min /
+    max) and the band width UB - LB as a heat map (black 0, red, yellow, white at its maximum). With
+    ``labels`` the rows are named (``"mean - 2 std"`` etc. when ``lower`` / ``upper`` are ``mean -/+ k std``),
+    the columns carry the frame times, the heat row gets a colour bar with its numeric range and a legend
+    below gives the number of samples, the intensity window and, for 3D, the slice shown.
+
+    Args:
+        band: has ``mean``, ``lower``, ``upper`` ``(T+1, C, *S)``; ``std`` and ``num_samples`` are optional.
+        path: the PNG file (its folder is created).
+        zoom: integer up-scaling (nearest) of every tile.
+        slice_axis, slice_index: slice of a 3D volume (default: the central slice of the last axis).
+        vmin, vmax: intensity window of the grey rows (default: the mean's min / max).
+        labels: annotate (frame times, row names, colour bar, legend); ``False`` gives the bare tile grid.
+        times: ``(T+1,)`` frame times (e.g. years); default ``t = k/T``, the fraction of the time span.
+        time_unit: unit appended to ``times`` (e.g. ``"y"``, ``"h"``).
+        font_size: text height in pixels (default: from the zoomed tile size, 11-16).
+
+    Returns:
+        the path.
+
+    Raises:
+        ValueError: wrong ranks or ``times`` without ``T+1`` entries.
     """
     mean, _ = _seq_check(band.mean, "band.mean")
     sd = mean.ndim - 2
+    col_labels = _time_labels(mean.shape[0], times, time_unit)
     lower, upper = _np(band.lower), _np(band.upper)
     ms, ls, us = (_slice(a, sd, slice_axis, slice_index) for a in (mean, lower, upper))
     lo = float(ms.min()) if vmin is None else vmin
     hi = float(ms.max()) if vmax is None else vmax
     width = us - ls
     wmax = float(width.max())
-    rows = [[_gray(f, lo, hi) for f in ls], [_gray(f, lo, hi) for f in ms], [_gray(f, lo, hi) for f in us],
-            [_heat(f[0], wmax) for f in width]]
-    t = mean.shape[0] - 1
-    img = _grid(rows, zoom, labels=[f"t={k}/{t}" for k in range(t + 1)])
+    tiles = [[_gray(f, lo, hi) for f in ls], [_gray(f, lo, hi) for f in ms], [_gray(f, lo, hi) for f in us],
+             [_heat(f[0], wmax) for f in width]]
+    if labels:
+        names = _confidence_row_labels(_band_multiplier(mean, getattr(band, "std", None), lower, upper))
+        rows = [_Row(t, n) for t, n in zip(tiles[:3], names[:3])] + [_Row(tiles[3], names[3], _heat_bar(wmax))]
+        n = getattr(band, "num_samples", None)
+        footer = [f"Pixel-wise confidence band over {n} samples." if n is not None else "Pixel-wise confidence band.",
+                  _window_note(lo, hi, mean.shape[1]),
+                  f"band width: heat map from 0 (black) to its maximum {_fmt_num(wmax)} (white)"
+                  + (", channel 0." if mean.shape[1] > 1 else ".")]
+        if times is None:
+            footer.append("t = k/T: fraction of the sequence's time span.")
+        footer += _slice_note(mean, sd, slice_axis, slice_index)
+        img = _figure(rows, col_labels, zoom, footer, font_size)
+    else:
+        img = _grid(tiles, zoom)
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     img.save(p)

@@ -98,6 +98,12 @@ class LatentGeodesicDiffusion(nn.Module):
         text_drop_prob: probability of replacing the text (+ covariate) condition by its null.
         num_train_timesteps, schedule: the noise schedule the model is trained with (kept so that the
             sampler can build a matching scheduler).
+        covariate_drop_prob: probability (training) of replacing the covariate tokens alone by their
+            missing-value tokens while the text is kept, so that the text pathway learns what the covariates
+            say (independent of ``text_drop_prob``, which drops text and covariates together).
+        context_to_timestep: also add an MLP of the whole flattened context (text and covariate tokens, or
+            their null tokens) to the UNet's timestep embedding, so that the instruction modulates every
+            ResNet block (as Imagen adds its pooled text embedding), not only the cross-attention levels.
         prediction_type: what the network predicts, as MONAI's schedulers name it: ``"v_prediction"``
             (default, ``v = sqrt(a) eps - sqrt(1 - a) z_0``), ``"epsilon"`` (the paper's choice) or
             ``"sample"`` (``z_0``). Why v by default: with the cosine schedule at T = 500 ``alpha_bar`` at
@@ -136,6 +142,8 @@ class LatentGeodesicDiffusion(nn.Module):
         num_train_timesteps: int = 500,
         schedule: str = "cosine",
         prediction_type: str = "v_prediction",
+        context_to_timestep: bool = False,
+        covariate_drop_prob: float = 0.0,
     ) -> None:
         super().__init__()
         if spatial_dims not in (2, 3):
@@ -154,7 +162,8 @@ class LatentGeodesicDiffusion(nn.Module):
                 f"latent_channels >= 1, num_frames >= 2 and image_channels >= 1 required, got "
                 f"{latent_channels}, {num_frames}, {image_channels}."
             )
-        for name, p in (("template_drop_prob", template_drop_prob), ("text_drop_prob", text_drop_prob)):
+        for name, p in (("template_drop_prob", template_drop_prob), ("text_drop_prob", text_drop_prob),
+                        ("covariate_drop_prob", covariate_drop_prob)):
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {p}.")
         if max_text_tokens is not None and max_text_tokens < 1:
@@ -183,7 +192,8 @@ class LatentGeodesicDiffusion(nn.Module):
             "resblock_updown": bool(resblock_updown), "fold_frames": bool(fold_frames),
             "template_drop_prob": float(template_drop_prob), "text_drop_prob": float(text_drop_prob),
             "num_train_timesteps": int(num_train_timesteps), "schedule": str(schedule),
-            "prediction_type": str(prediction_type),
+            "prediction_type": str(prediction_type), "context_to_timestep": bool(context_to_timestep),
+            "covariate_drop_prob": float(covariate_drop_prob),
         }
         self.spatial_dims = spatial_dims
         self.latent_channels = int(latent_channels)
@@ -197,6 +207,7 @@ class LatentGeodesicDiffusion(nn.Module):
         self.fold_frames = bool(fold_frames)
         self.template_drop_prob = float(template_drop_prob)
         self.text_drop_prob = float(text_drop_prob)
+        self.covariate_drop_prob = float(covariate_drop_prob)
         self.num_train_timesteps = int(num_train_timesteps)
         self.schedule = str(schedule)
         self.prediction_type = str(prediction_type)
@@ -208,7 +219,13 @@ class LatentGeodesicDiffusion(nn.Module):
             unet_dims, in_ch, out_ch = spatial_dims, f * c + g, f * c
         else:
             unet_dims, in_ch, out_ch = 3, c + g, c
+        num_text_tokens = 1 if max_text_tokens is None else int(max_text_tokens)
+        num_ctx_tokens = num_text_tokens + (len(covariates) if covariates else 0)
+        self.context_to_timestep = bool(context_to_timestep)
         self.unet = DiffusionModelUNet(
+            # the "class" branch of MONAI's UNet adds a vector to the timestep embedding; it is re-purposed
+            # below to carry the whole conditioning context
+            num_class_embeds=1 if self.context_to_timestep else None,
             spatial_dims=unet_dims,
             in_channels=in_ch,
             out_channels=out_ch,
@@ -223,8 +240,21 @@ class LatentGeodesicDiffusion(nn.Module):
             resblock_updown=resblock_updown,
         )
 
+        if self.context_to_timestep:
+            # Imagen-style global conditioning: the flattened context (text + covariate tokens, null tokens
+            # when dropped) is mapped onto the timestep embedding, which every ResNet block of the UNet
+            # receives. Cross-attention alone reaches only the attention levels (the lowest ones in small
+            # configs), and there the instruction barely changed the samples. Zero-initialised output:
+            # training starts from the plain UNet.
+            time_dim = int(channels[0]) * 4
+            head = nn.Linear(time_dim, time_dim)
+            nn.init.zeros_(head.weight)
+            nn.init.zeros_(head.bias)
+            self.unet.class_embedding = nn.Sequential(
+                nn.Linear(num_ctx_tokens * self.cross_attention_dim, time_dim), nn.SiLU(), head
+            )
         # text: projection to the cross-attention width, learned pad and null tokens
-        self.num_text_tokens = 1 if max_text_tokens is None else int(max_text_tokens)
+        self.num_text_tokens = num_text_tokens
         self.text_proj = nn.Linear(self.text_embed_dim, self.cross_attention_dim)
         self.text_pad = nn.Parameter(torch.randn(self.cross_attention_dim) * 0.02)
         self.null_text = nn.Parameter(torch.randn(self.num_text_tokens, self.cross_attention_dim) * 0.02)
@@ -243,6 +273,12 @@ class LatentGeodesicDiffusion(nn.Module):
         self.register_buffer("normalization_fitted", torch.zeros((), dtype=torch.bool))
         # max |normalised training latent|: the sampler clips predicted z_0 to (a margin of) this range
         self.register_buffer("latent_bound", torch.zeros(()))
+        # (min, max) of each continuous covariate over the training pairs, so that a request outside the
+        # range the model has seen can be flagged at sampling time; (inf, -inf) = unknown / categorical
+        n_cov = len(covariates) if covariates else 0
+        rng = torch.empty(n_cov, 2)
+        rng[:, 0], rng[:, 1] = float("inf"), float("-inf")
+        self.register_buffer("covariate_range", rng)
 
     # ------------------------------------------------------------------ configuration
     @classmethod
@@ -263,7 +299,7 @@ class LatentGeodesicDiffusion(nn.Module):
     # ------------------------------------------------------------------ normalisation
     @torch.no_grad()
     def fit_normalization(self, latents: torch.Tensor, templates: torch.Tensor | None = None,
-                          eps: float = 1e-6) -> None:
+                          eps: float = 1e-6, covariates: torch.Tensor | None = None) -> None:
         """Fit the per-channel latent shift/scale (and the template-gradient scale).
 
         Args:
@@ -271,6 +307,8 @@ class LatentGeodesicDiffusion(nn.Module):
             templates: optional training templates ``(N, image_channels, *S)``; their gradient's std
                 becomes the template-condition scale.
             eps: floor of the scales.
+            covariates: optional training covariates ``(N, K)`` (as from ``CovariateEmbedding.to_tensor``);
+                the range of each continuous one is stored in :attr:`covariate_range`.
 
         Raises:
             ValueError: shapes that do not match the model.
@@ -284,7 +322,32 @@ class LatentGeodesicDiffusion(nn.Module):
             self._check_template(templates)
             g = template_gradient(templates.to(self.null_template), self.latent_shape)
             self.template_scale.copy_(g.std().clamp_min(eps))
+        if covariates is not None and self.covariate_embedding is not None:
+            self.fit_covariate_range(covariates)
         self.normalization_fitted.fill_(True)
+
+    @torch.no_grad()
+    def fit_covariate_range(self, covariates: torch.Tensor) -> None:
+        """Store the (min, max) of each continuous covariate over ``covariates`` ``(N, K)`` (NaN = missing)."""
+        specs = self.covariate_embedding.specs if self.covariate_embedding is not None else []
+        if covariates.ndim != 2 or covariates.shape[1] != len(specs):
+            raise ValueError(f"covariates must be (N, {len(specs)}), got shape {tuple(covariates.shape)}.")
+        for j, spec in enumerate(specs):
+            col = covariates[:, j].to(torch.float64)
+            col = col[~torch.isnan(col)]
+            if spec.kind == "continuous" and col.numel() > 0:
+                self.covariate_range[j, 0] = float(col.min())
+                self.covariate_range[j, 1] = float(col.max())
+
+    def training_ranges(self) -> dict[str, tuple[float, float]]:
+        """``{name: (min, max)}`` of the continuous covariates seen in training (empty when not stored)."""
+        specs = self.covariate_embedding.specs if self.covariate_embedding is not None else []
+        out = {}
+        for j, spec in enumerate(specs):
+            lo, hi = (float(x) for x in self.covariate_range[j])
+            if spec.kind == "continuous" and lo <= hi:
+                out[spec.name] = (lo, hi)
+        return out
 
     def _stat_shape(self, x: torch.Tensor) -> tuple[int, ...]:
         return (1, 1, self.latent_channels) + (1,) * (x.ndim - 3)
@@ -415,6 +478,14 @@ class LatentGeodesicDiffusion(nn.Module):
                 m = drop_template.to(device).bool().view(-1, *([1] * (cond.ndim - 1)))
                 cond = torch.where(m, null_cond, cond)
         context = self.text_context(text, covariates, batch_size)
+        if self.training and self.covariate_drop_prob > 0 and self.covariate_embedding is not None:
+            # covariate tokens dropped on their own (the text kept): the text pathway must then carry the
+            # interval / diagnosis itself, as when a user types an instruction and gives no covariates
+            drop_cov = torch.rand(batch_size, generator=generator, device=device) < self.covariate_drop_prob
+            k = self.covariate_embedding.num_tokens
+            null_cov = self.covariate_embedding.null_tokens(batch_size).to(context)
+            cov_part = torch.where(drop_cov.view(-1, 1, 1), null_cov, context[:, -k:])
+            context = torch.cat([context[:, :-k], cov_part], dim=1)
         if drop_text is not None:
             m = drop_text.to(device).bool().view(-1, 1, 1)
             context = torch.where(m, self.null_context(batch_size), context)
@@ -459,16 +530,22 @@ class LatentGeodesicDiffusion(nn.Module):
             timesteps = timesteps.expand(b)
         cond = cond.to(x.dtype)
         context = context.to(x.dtype)
+        if self.context_to_timestep and context.shape[1] != self.num_context_tokens:
+            raise ValueError(
+                f"context must have {self.num_context_tokens} tokens (text + covariates), got shape "
+                f"{tuple(context.shape)}."
+            )
+        global_ctx = context.flatten(1) if self.context_to_timestep else None
         if self.fold_frames:
             h = torch.cat([x.reshape(b, f * c, *s), cond], dim=1)
             h, sizes = self._pad(h, self.spatial_dims)
-            out = self.unet(h, timesteps=timesteps, context=context)
+            out = self.unet(h, timesteps=timesteps, context=context, class_labels=global_ctx)
             out = out[(slice(None), slice(None)) + tuple(slice(0, n) for n in sizes)]
             return out.reshape(b, f, c, *s)
         # 2D latents: a 3D UNet over (frames, h, w); the template gradient is the same on every frame
         h = torch.cat([x.transpose(1, 2), cond[:, :, None].expand(-1, -1, f, *s)], dim=1)
         h, sizes = self._pad(h, 3)
-        out = self.unet(h, timesteps=timesteps, context=context)
+        out = self.unet(h, timesteps=timesteps, context=context, class_labels=global_ctx)
         out = out[(slice(None), slice(None)) + tuple(slice(0, n) for n in sizes)]
         return out.transpose(1, 2).contiguous()
 

@@ -26,6 +26,13 @@ from .checks import (
     EnsureFinited,
     source_name,
 )
+from .instruction_parser import (
+    INSTRUCTION_COVARIATES,
+    ParseInstruction,
+    ParseInstructiond,
+    merge_covariates,
+    parse_instruction,
+)
 from .pipeline import longitudinal_preprocessing, prepare_template
 from .skull_strip import AtlasSkullStrip, AtlasSkullStripd
 from .slicing import SLICE_META_KEY, ExtractSlice, ExtractSliced, slice_affine
@@ -40,6 +47,7 @@ from .text import (
 __all__ = [
     "DEFAULT_ALIGN_META_KEY",
     "DEFAULT_INSTRUCTION_TEMPLATES",
+    "INSTRUCTION_COVARIATES",
     "SLICE_META_KEY",
     "AffineAlign",
     "AffineAlignd",
@@ -56,6 +64,8 @@ __all__ = [
     "ExtractSliced",
     "N4BiasFieldCorrection",
     "N4BiasFieldCorrectiond",
+    "ParseInstruction",
+    "ParseInstructiond",
     "affine_to_sitk_geometry",
     "alignment_info",
     "apply_template_alignment",
@@ -64,6 +74,8 @@ __all__ = [
     "load_instruction_templates",
     "load_reference",
     "longitudinal_preprocessing",
+    "merge_covariates",
+    "parse_instruction",
     "prepare_template",
     "register_affine",
     "sitk_geometry_to_affine",
