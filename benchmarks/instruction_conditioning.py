@@ -105,8 +105,8 @@ def main() -> None:
         g = grids[mode]
         rho = {dx: spearman(np.repeat(DOSES, len(tm)), g[dx].reshape(-1)) for dx in g}
         print(f"dose grid ({mode}): rho CN {rho['CN']:.3f}, AD {rho['AD']:.3f}; AD > CN "
-              f"{100 * float((g['AD'] > g['CN']).mean()):.0f} %; means CN {np.round(g['CN'].mean(1), 3).tolist()}, "
-              f"AD {np.round(g['AD'].mean(1), 3).tolist()}")
+              f"{100 * float((g['AD'] > g['CN']).mean()):.0f} %; means CN "
+              f"{', '.join(f'{x:.3f}' for x in g['CN'].mean(1))}; AD {', '.join(f'{x:.3f}' for x in g['AD'].mean(1))}")
     diff = max(float(np.abs(grids["text"][dx].mean(1) - grids["both"][dx].mean(1)).max()) for dx in ("CN", "AD"))
     print(f"largest |text only - both| of a per-interval mean: {diff:.4f}")
 
