@@ -663,3 +663,22 @@ def test_3d_and_plant_end_to_end(bundle, tmp_path, shared_data):
     assert rep["image_shape"] == list(spatial)
     if bundle == "igg_plant":
         assert rep["dose_response"]["region"] == "foreground" and "all" in rep["dose_response"]["groups"]
+
+
+def test_inference_inputs_parse_the_instruction_and_flags_win(tmp_path):
+    import nibabel as nib_
+
+    tpl = tmp_path / "t.nii.gz"
+    nib_.save(nib_.Nifti1Image(np.zeros((8, 8), np.float32), np.eye(4)), str(tpl))
+    text = "75-year-old man with Alzheimer's, 4 years later"
+    item = glue.inference_items(template=tpl, instruction=text)[0]
+    assert item["covariates"] == {"interval_years": 4.0, "age": 75.0, "sex": "M", "diagnosis": "AD"}
+    # --covariates beat the text; the flags beat both
+    item = glue.inference_items(template=tpl, instruction=text, covariates={"age": 70},
+                                overrides={"interval_years": 2, "sex": None})[0]
+    assert item["covariates"] == {"interval_years": 2, "age": 70, "sex": "M", "diagnosis": "AD"}
+    assert item["text"] == text  # the instruction itself is kept for the text encoder
+    off = glue.inference_items(template=tpl, instruction=text, parse_instructions=False)[0]
+    assert off["covariates"] == {}
+    with pytest.raises(ValueError, match=r"unknown covariate override.*interval_hours.*'brain'"):
+        glue.inference_items(template=tpl, instruction=text, overrides={"interval_hours": 5})

@@ -198,7 +198,11 @@ def covariate_model(tmp_path_factory):
         net.latent_bound.fill_(2.0)
         net.fit_covariate_range(torch.tensor([[0.5, 60.0, 0.0, 0.0], [4.5, 85.0, 1.0, 2.0]]))
     path = tmp_path_factory.mktemp("emb") / "para.pt"
-    torch.save({t: torch.randn(4) for t in PARAPHRASES + ["a scan"]}, path)
+    canonical = ["75-year-old male, Alzheimer's disease; follow-up after 4.0 years",
+                 "75-year-old male, Alzheimer's disease; follow-up after 1.0 years",
+                 "70-year-old female, cognitively normal; follow-up after 6.0 years",
+                 "70-year-old female, cognitively normal; follow-up after 2.0 years"]
+    torch.save({t: torch.randn(4) for t in PARAPHRASES + ["a scan"] + canonical}, path)
     return ae.eval(), net.eval(), PrecomputedTextEncoder(path)
 
 
@@ -237,3 +241,20 @@ def test_requests_outside_the_training_range_warn(covariate_model):
     clone = LatentGeodesicDiffusion.from_config(net.config)
     clone.load_state_dict(net.state_dict())
     assert clone.training_ranges() == net.training_ranges()
+
+
+def test_paraphrases_are_encoded_in_the_training_wording(covariate_model):
+    """With a text pathway that matters, paraphrases still give one sample: the text is rebuilt canonically."""
+    ae, net, te = covariate_model
+    saved = net.text_proj.weight.detach().clone()
+    try:
+        with torch.no_grad():
+            torch.nn.init.normal_(net.text_proj.weight, std=1.0)
+        on = IGGSampler(ae, net, te, progress=False)
+        off = IGGSampler(ae, net, te, progress=False, canonical_instructions=False)
+        ref = _sample(on, PARAPHRASES[0])
+        assert all(torch.allclose(_sample(on, t), ref, atol=1e-5) for t in PARAPHRASES[1:])
+        assert not torch.allclose(_sample(off, PARAPHRASES[1]), _sample(off, PARAPHRASES[2]), atol=1e-4)
+    finally:
+        with torch.no_grad():
+            net.text_proj.weight.copy_(saved)

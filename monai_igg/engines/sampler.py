@@ -146,6 +146,9 @@ class IGGSampler:
         parse_instructions: fill the covariates that a call does not give from its instruction texts with
             :func:`monai_igg.transforms.parse_instruction` (explicit covariates win); with ``False`` only the
             text pathway carries what a typed instruction says.
+        canonical_instructions: where the covariates of a call (given or parsed) are complete, encode the
+            instruction in the wording the model was trained on (``BuildInstruction``) instead of the typed
+            one, so that paraphrases of one request give the same sample.
 
     Raises:
         ValueError: autoencoder and diffusion that do not fit together (latent size, channels, frames),
@@ -156,7 +159,7 @@ class IGGSampler:
                  text_encoder: TextEncoder | None = None, scheduler: Any = None,
                  device: torch.device | str | None = None, progress: bool = True, eta: float = 0.0,
                  clip_latents: float | str | None = "auto", clip_margin: float = 1.25,
-                 parse_instructions: bool = True) -> None:
+                 parse_instructions: bool = True, canonical_instructions: bool = True) -> None:
         if isinstance(diffusion, ExponentialMovingAverage):
             diffusion = diffusion.module
         self.diffusion = diffusion
@@ -168,6 +171,7 @@ class IGGSampler:
         self.progress = progress
         self.eta = float(eta)
         self.parse_instructions = bool(parse_instructions)
+        self.canonical_instructions = bool(canonical_instructions)
         if scheduler is None:
             scheduler = build_scheduler("ddim", diffusion.num_train_timesteps, diffusion.schedule,
                                         prediction_type=diffusion.prediction_type)
@@ -278,6 +282,38 @@ class IGGSampler:
         self._warn_out_of_range(cov)
         return cov
 
+    def _canonical_texts(self, texts: Any, cov: torch.Tensor, num_templates: int) -> Any:
+        """Rewrite each free-text instruction whose covariates are complete in the training wording.
+
+        The model only ever saw instructions in the project's own wording (``BuildInstruction``); a
+        paraphrase is a different point for the text encoder, so two phrasings of one request would give
+        different samples. Where the covariates (given or parsed) fill the wording's every field, the text
+        is rebuilt from them; other texts are kept.
+        """
+        if texts is None or isinstance(texts, TextEmbedding):
+            return texts
+        from monai_igg.transforms.text import BuildInstruction
+
+        specs = self.diffusion.covariate_embedding.specs
+        names = [s.name for s in specs]
+        task = "plant" if "interval_hours" in names and "interval_years" not in names else "brain"
+        build = BuildInstruction(task)
+        rows = [texts] * num_templates if isinstance(texts, str) else list(texts)
+        if all(not t for t in rows):
+            return texts
+        out = []
+        for text, values in zip(rows, cov.tolist()):
+            meta = {}
+            for spec, v in zip(specs, values):
+                if v != v:  # NaN: not given
+                    continue
+                meta[spec.name] = spec.categories[int(v)] if spec.kind == "categorical" else float(v)
+            try:
+                out.append(build(meta) if text else text)
+            except (KeyError, ValueError):
+                out.append(text)  # incomplete: the user's own words
+        return out
+
     def _parsed_covariates(self, texts: Any, num_templates: int, emb: Any, rows_needed: torch.Tensor) -> torch.Tensor:
         """``(M, K)`` covariates read from the instruction texts of ``rows_needed`` (NaN where nothing is read)."""
         from monai_igg.transforms.instruction_parser import parse_instruction
@@ -358,8 +394,12 @@ class IGGSampler:
             raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}.")
         templates = self._templates(template)
         m = templates.shape[0]
-        emb = self._texts(texts, m)
+        emb = self._texts(texts, m)  # validates the texts (one per template) before anything reads them
         cov = self._covariates(covariates, m, texts)
+        if self.canonical_instructions and cov is not None:
+            canonical = self._canonical_texts(texts, cov, m)
+            if canonical is not texts:
+                emb = self._texts(canonical, m)
         self.diffusion.eval()
         self.autoencoder.eval()
         cond = self.diffusion.template_condition(templates)
