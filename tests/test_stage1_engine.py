@@ -208,7 +208,7 @@ def test_cosine_per_stage_learning_rate(tmp_path):
     assert rates[8] == pytest.approx(lr)  # the propagator stage restarts
     assert min(rates) > 0.1 * lr - 1e-12
     # the schedule's state is part of the checkpoint (an interrupted run resumes at the same rate)
-    assert "lr_scheduler" in torch.load(latest_checkpoint(tmp_path), weights_only=False)
+    assert "lr_scheduler" in torch.load(latest_checkpoint(tmp_path), weights_only=True)
     with pytest.raises(ValueError, match="lr_schedule"):
         build_stage1_trainer(_ae(), data, lr_schedule="step")
 

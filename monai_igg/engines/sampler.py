@@ -243,6 +243,23 @@ class IGGSampler:
             )
         return t.to(self.device, torch.float32)
 
+    @staticmethod
+    def _text_list(texts: Any, num_templates: int) -> list[str] | TextEmbedding:
+        """One instruction per template (a single str or None is repeated); a TextEmbedding passes through."""
+        if isinstance(texts, TextEmbedding):
+            return texts
+        if texts is None or isinstance(texts, str):
+            return [texts or ""] * num_templates
+        texts = list(texts)
+        if any(not isinstance(t, str) for t in texts):
+            raise ValueError("texts must be a str, a sequence of str, a TextEmbedding or None.")
+        if len(texts) != num_templates:
+            raise ValueError(
+                f"got {num_templates} template(s) but {len(texts)} text(s); pass one text per template "
+                f"(or a single str for all)."
+            )
+        return texts
+
     def _texts(self, texts: Any, num_templates: int) -> TextEmbedding:
         m = self.diffusion
         if isinstance(texts, TextEmbedding):
@@ -282,7 +299,7 @@ class IGGSampler:
         self._warn_out_of_range(cov)
         return cov
 
-    def _canonical_texts(self, texts: Any, cov: torch.Tensor, num_templates: int) -> Any:
+    def _canonical_texts(self, texts: Any, cov: torch.Tensor) -> Any:
         """Rewrite each free-text instruction whose covariates are complete in the training wording.
 
         The model only ever saw instructions in the project's own wording (``BuildInstruction``); a
@@ -298,11 +315,10 @@ class IGGSampler:
         names = [s.name for s in specs]
         task = "plant" if "interval_hours" in names and "interval_years" not in names else "brain"
         build = BuildInstruction(task)
-        rows = [texts] * num_templates if isinstance(texts, str) else list(texts)
-        if all(not t for t in rows):
+        if all(not t for t in texts):
             return texts
         out = []
-        for text, values in zip(rows, cov.tolist()):
+        for text, values in zip(texts, cov.tolist()):
             meta = {}
             for spec, v in zip(specs, values):
                 if v != v:  # NaN: not given
@@ -322,7 +338,6 @@ class IGGSampler:
         task = "plant" if "interval_hours" in names and "interval_years" not in names else "brain"
         diagnosis = next((s for s in emb.specs if s.name == "diagnosis"), None)
         labels = tuple(diagnosis.categories) if diagnosis is not None else ("CN", "MCI", "AD")
-        texts = [texts] * num_templates if isinstance(texts, str) else list(texts)
         rows = []
         for t, needed in zip(texts, rows_needed.tolist()):
             found = parse_instruction(str(t), task=task, diagnosis_labels=labels) if t and needed else {}
@@ -394,12 +409,11 @@ class IGGSampler:
             raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}.")
         templates = self._templates(template)
         m = templates.shape[0]
-        emb = self._texts(texts, m)  # validates the texts (one per template) before anything reads them
+        texts = self._text_list(texts, m)  # one per template, checked before anything reads them
         cov = self._covariates(covariates, m, texts)
         if self.canonical_instructions and cov is not None:
-            canonical = self._canonical_texts(texts, cov, m)
-            if canonical is not texts:
-                emb = self._texts(canonical, m)
+            texts = self._canonical_texts(texts, cov)
+        emb = self._texts(texts, m)
         self.diffusion.eval()
         self.autoencoder.eval()
         cond = self.diffusion.template_condition(templates)

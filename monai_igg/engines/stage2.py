@@ -146,7 +146,7 @@ class LatentDataset(Dataset):
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"latent cache {str(path)!r} does not exist.")
-        s = torch.load(path, map_location="cpu", weights_only=False)
+        s = torch.load(path, map_location="cpu", weights_only=True)
         need = {"latents", "templates", "targets", "texts", "text_tokens", "text_mask", "text_pooled"}
         if not isinstance(s, dict) or not need <= set(s):
             raise ValueError(f"latent cache {str(path)!r} lacks keys {sorted(need - set(s or {}))}.")

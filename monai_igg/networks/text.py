@@ -179,7 +179,7 @@ class TextEncoder(ABC):
     def _load_cache_file(self) -> None:
         if self.cache_file is None or not self.cache_file.exists():
             return
-        payload = torch.load(self.cache_file, map_location="cpu", weights_only=False)
+        payload = torch.load(self.cache_file, map_location="cpu", weights_only=True)
         if not isinstance(payload, dict) or payload.get("identifier") != self.identifier:
             raise ValueError(
                 f"cache_file {str(self.cache_file)!r} was written by encoder "
@@ -468,7 +468,7 @@ class PrecomputedTextEncoder(TextEncoder):
     def _read(self, path: Path) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
         suffix = path.suffix.lower()
         if suffix in (".pt", ".pth"):
-            data = torch.load(path, map_location="cpu", weights_only=False)
+            data = torch.load(path, map_location="cpu", weights_only=True)
             if not isinstance(data, dict):
                 raise ValueError(f"path {str(path)!r}: expected a dict, got {type(data).__name__}.")
             if "texts" in data and "embeddings" in data:
