@@ -283,6 +283,41 @@ def test_every_config_parses(bundle, config_set):
             assert all(i in parser for i in ids), (config_set, [i for i in ids if i not in parser])
 
 
+# The model zoo's 20240725 metadata schema (MONAI-extra-test-data release 0.8.1, the file every zoo
+# bundle's "schema" points at), shipped so the check runs offline; see tests/data/README.md.
+ZOO_SCHEMA = Path(__file__).parent / "data" / "meta_schema_20240725.json"
+
+
+@pytest.mark.parametrize("bundle", BUNDLES)
+def test_metadata_validates_against_the_model_zoo_schema(bundle, tmp_path):
+    from monai.bundle import verify_metadata
+
+    meta_file = BUNDLES_DIR / bundle / "configs" / "metadata.json"
+    meta = json.loads(meta_file.read_text())
+    assert meta["schema"].endswith("/meta_schema_20240725.json"), meta["schema"]
+    schema = tmp_path / "schema.json"  # an existing file: verify_metadata does not download
+    schema.write_bytes(ZOO_SCHEMA.read_bytes())
+    verify_metadata(meta_file=str(meta_file), filepath=str(schema))
+    # the check is real: metadata without a required key, or a tensor with a bad shape type, fail it
+    for broken in ({k: v for k, v in meta.items() if k != "numpy_version"},
+                   {**meta, "network_data_format": {"inputs": {"image": {"type": "image"}}, "outputs": {}}}):
+        bad = tmp_path / "metadata.json"
+        bad.write_text(json.dumps(broken))
+        with pytest.raises(ValueError, match="Failed validating"):
+            verify_metadata(meta_file=str(bad), filepath=str(schema))
+
+
+@pytest.mark.parametrize("bundle", BUNDLES)
+def test_run_id_run_is_the_default_of_every_config(bundle):
+    """Like every zoo bundle, ``run`` is the run id of each config; the named ids stay as aliases."""
+    for name, alias in (("train.json", "training"), ("inference.json", "inference"), ("evaluate.json", "evaluate")):
+        cfg = json.loads((BUNDLES_DIR / bundle / "configs" / name).read_text())
+        assert cfg["run"] == f"$@{alias}", (bundle, name)
+        assert alias in cfg
+    train = json.loads((BUNDLES_DIR / bundle / "configs" / "train.json").read_text())
+    assert "inferer" not in train["train"]
+
+
 def test_bundles_share_one_structure():
     """The 3D and plant bundles are the 2D bundle with other values: same keys, same run ids."""
 
@@ -440,7 +475,7 @@ def trained_2d(tmp_path_factory, shared_data):
     tiny = _overlay(tmp / "tiny.json", dict(_tiny(bundle), text_encoder_name="minilm"))
     out = tmp / "out"
     log = _bundle_cli(
-        "training",
+        "run",  # the model zoo's default run id, an alias of "training"
         _configs(bundle, "train.json") + [tiny],
         bundle_root=BUNDLES_DIR / bundle,
         output_dir=out,
