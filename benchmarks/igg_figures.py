@@ -32,28 +32,10 @@ import torch
 from sampling import add_pipeline_args, covariates_of, prepare, ssim_fn  # benchmarks/ is on sys.path
 
 from monai_igg.data.dataset import build_text
+from monai_igg.engines.bundle import spearman  # scipy.stats.spearmanr; NaN for a constant input
 from monai_igg.engines.sampler import IGGSampler
 from monai_igg.engines.writers import save_confidence_png, save_gif, save_montage_png, save_samples_nifti
-from monai_igg.networks.guidance import build_scheduler
-
-
-def rankdata(x: torch.Tensor) -> torch.Tensor:
-    """Average ranks (ties share their mean rank)."""
-    x = x.double().reshape(-1)
-    order = torch.argsort(x)
-    ranks = torch.empty_like(x)
-    ranks[order] = torch.arange(1, len(x) + 1, dtype=torch.float64)
-    for v in torch.unique(x):
-        m = x == v
-        if int(m.sum()) > 1:
-            ranks[m] = ranks[m].mean()
-    return ranks
-
-
-def spearman(x, y) -> float:
-    rx, ry = rankdata(torch.as_tensor(x)), rankdata(torch.as_tensor(y))
-    rx, ry = rx - rx.mean(), ry - ry.mean()
-    return float((rx * ry).sum() / (rx.norm() * ry.norm()).clamp_min(1e-12))
+from monai_igg.networks.schedulers import build_scheduler
 
 
 def ventricular_expansion(detjac_last: torch.Tensor, ventricles: torch.Tensor) -> torch.Tensor:

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from monai.utils import convert_to_tensor
 
 from monai_igg.data import LongitudinalDataset
 from monai_igg.engines.bundle import build_text_encoder, region_expansion, spearman
@@ -73,7 +74,7 @@ def main() -> None:
         item = ds[i]
         templates.setdefault(item["subject"], item)
     tm = list(templates.values())
-    plain = lambda x: (x.as_tensor() if hasattr(x, "as_tensor") else x).float()  # noqa: E731
+    plain = lambda x: convert_to_tensor(x, dtype=torch.float32, track_meta=False)  # noqa: E731
     src = torch.stack([plain(t["source"]) for t in tm])
     region = torch.stack([plain(t["source_ventricles"]) for t in tm])
     samplers = {p: IGGSampler(ae, net, te, progress=False, parse_instructions=p) for p in (True, False)}

@@ -39,9 +39,10 @@ from monai_igg.engines.stage1 import load_autoencoder, train_autoencoder
 from monai_igg.engines.stage2 import build_stage2_trainer, compute_latents, load_diffusion
 from monai_igg.geodesic import FluidMetric
 from monai_igg.networks.autoencoder import NeurEPDiffAutoencoder
+from monai_igg.networks.covariates import DEFAULT_COVARIATES
 from monai_igg.networks.diffusion import LatentGeodesicDiffusion
-from monai_igg.networks.guidance import build_scheduler
-from monai_igg.networks.text import DEFAULT_COVARIATES, MiniLMTextEncoder
+from monai_igg.networks.schedulers import build_scheduler
+from monai_igg.networks.text import MiniLMTextEncoder
 
 COVARIATE_KEYS = ("interval_years", "age", "sex", "diagnosis")
 

@@ -8,39 +8,86 @@ defined on the same voxel grid (2D or 3D NIfTI) and writes, with the source's af
 ``v0.nii.gz`` (initial velocity, vector components last, voxel units), ``warped.nii.gz``
 (source deformed to the target), ``detjac.nii.gz`` (Jacobian determinant of phi_1),
 ``overview.png`` and ``summary.json``.
+
+Every output is written under a temporary name in ``--out`` and renamed into place once all of
+them are complete, so a failed run leaves no half-written file; outputs that would overwrite an
+input, or whose path is an existing directory, are refused before anything is written.
+``summary.json`` records ``status`` (``"registered"`` or ``"folded"``), ``folded_fraction`` (voxels
+with DetJac <= 0; also under its older name ``folding_fraction``), ``folded_voxels`` and
+``detjac_min``.
+
+Exit status: 0 registered; 3 registered but folded (some DetJac <= 0: the map is not a
+diffeomorphism; outputs are written and a warning names the options to change); 2 bad input or
+option (incl. a registration that diverged to NaN / Inf, with the option that caused it); 1 other
+runtime failure (I/O, out of memory). Errors are one line on stderr.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
+import uuid
+import warnings
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "EXIT_OK", "EXIT_FAILED", "EXIT_BAD_INPUT", "EXIT_FOLDED"]
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_FOLDED = 0, 1, 2, 3
+
+# Library arguments named by NonFiniteError.parameter -> the option a command-line user can change.
+_OPTION_OF = {"sigma": "--sigma", "lr": "--lr", "num_steps": "--num-steps"}
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``python -m monai_igg`` parser (sub-command ``register``)."""
     parser = argparse.ArgumentParser(prog="python -m monai_igg", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    reg = sub.add_parser("register", help="LDDMM registration of two NIfTI images by geodesic shooting")
+    reg = sub.add_parser(
+        "register",
+        help="LDDMM registration of two NIfTI images by geodesic shooting",
+        description=__doc__.split("\n\n", 2)[2],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     reg.add_argument("source", nargs="?", help="source / template image (NIfTI, 2D or 3D)")
     reg.add_argument("target", nargs="?", help="target image on the same voxel grid as the source")
     reg.add_argument("--out", required=True, help="output directory (created if missing)")
     reg.add_argument("--demo", action="store_true", help="register the built-in demo pair instead of files")
-    reg.add_argument("--demo-size", type=int, default=64, help="size of the demo images (default 64)")
-    reg.add_argument("--alpha", type=float, default=3.0, help="metric: weight of the Laplacian (default 3)")
-    reg.add_argument("--gamma", type=float, default=1.0, help="metric: weight of the identity (default 1)")
-    reg.add_argument("--power", type=float, default=3.0, help="metric: exponent of L (default 3)")
-    reg.add_argument("--sigma", type=float, default=0.02, help="image noise level, intensities in [0, 1]")
-    reg.add_argument("--num-steps", type=int, default=10, help="time steps of the geodesic")
+    reg.add_argument("--demo-size", type=_positive_int, default=64, help="size of the demo images (default 64)")
+    reg.add_argument("--alpha", type=_positive_float, default=3.0, help="metric: weight of the Laplacian (default 3)")
+    reg.add_argument("--gamma", type=_positive_float, default=1.0, help="metric: weight of the identity (default 1)")
+    reg.add_argument("--power", type=_positive_float, default=3.0, help="metric: exponent of L (default 3)")
+    reg.add_argument("--sigma", type=_positive_float, default=0.02, help="image noise level, intensities in [0, 1]")
+    reg.add_argument("--num-steps", type=_positive_int, default=10, help="time steps of the geodesic")
     reg.add_argument("--method", default="rk4", choices=["euler", "rk4", "lagrangian"], help="shooting method")
-    reg.add_argument("--max-iter", type=int, default=150, help="optimiser iterations")
-    reg.add_argument("--lr", type=float, default=0.05, help="Adam learning rate on the whitened v0")
+    reg.add_argument("--max-iter", type=_positive_int, default=150, help="optimiser iterations")
+    reg.add_argument("--lr", type=_positive_float, default=0.05, help="Adam learning rate on the whitened v0")
     reg.add_argument("--no-normalize", action="store_true", help="keep raw intensities (else joint [0, 1] scaling)")
     reg.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="torch device")
     reg.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -63,6 +110,8 @@ def _load_nifti(path: str, name: str):
         data = data[..., 0]
     if data.ndim not in (2, 3):
         raise ValueError(f"{name} image {p} must be 2D or 3D, got shape {data.shape}.")
+    if data.size == 0:
+        raise ValueError(f"{name} image {p} is empty, shape {data.shape}.")
     if not np.isfinite(data).all():
         raise ValueError(f"{name} image {p} contains {int((~np.isfinite(data)).sum())} NaN/Inf voxels.")
     return data, img.affine
@@ -110,9 +159,94 @@ def _overview_png(source, target, warped, detjac, path: Path) -> None:
     plt.close(fig)
 
 
-def _run_register(args) -> dict:
-    from monai_igg.geodesic import FluidMetric, register
+def _resolve_device(name: str) -> torch.device:
+    """``--device`` as a usable ``torch.device``; ``ValueError`` with one line otherwise."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError) as err:
+        raise ValueError(f"--device {name!r} is not a torch device: {str(err).splitlines()[0]}") from err
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(
+                f"--device {name!r}: CUDA is not available here (torch {torch.__version__}); use --device cpu."
+            )
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"--device {name!r}: only {torch.cuda.device_count()} CUDA device(s) are visible.")
+    try:  # other backends (mps, xpu, ...) only fail on first use
+        torch.zeros(1, device=device)
+    except Exception as err:  # the backends raise RuntimeError, AssertionError, NotImplementedError ...
+        raise ValueError(f"--device {name!r} cannot be used: {str(err).splitlines()[0]}") from err
+    return device
 
+
+def _check_outputs(out: Path, names: Sequence[str], inputs: dict[str, str]) -> list[Path]:
+    """Refuse, before anything is written, outputs that would destroy an input or cannot be files.
+
+    Args:
+        out: the ``--out`` directory (may not exist yet).
+        names: file names that will be written in ``out``.
+        inputs: ``{"source": path, "target": path}`` of the images read.
+
+    Returns:
+        the output paths, in the order of ``names``.
+
+    Raises:
+        ValueError: ``out`` is an existing non-directory, an output path is an existing directory, or
+            an output resolves to (or is a hard link of) an input.
+    """
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a directory.")
+    resolved = {role: Path(p).resolve() for role, p in inputs.items()}
+    paths = []
+    for name in names:
+        path = out / name
+        if path.is_dir():
+            raise ValueError(f"output {path} is an existing directory; remove it or choose another --out.")
+        for role, src in resolved.items():
+            same = path.resolve() == src or (path.exists() and src.exists() and os.path.samefile(path, src))
+            if same:
+                raise ValueError(
+                    f"output {path} would overwrite the {role} image {inputs[role]}; choose another --out."
+                )
+        paths.append(path)
+    return paths
+
+
+def _write_all(writers: dict[Path, Callable[[Path], None]]) -> None:
+    """Write every output under a temporary name, then rename all of them into place.
+
+    The temporary names live in the destination folder (``os.replace`` is atomic only within one
+    file system) and end with the final name (nibabel and matplotlib pick the format from it). A
+    failure at any point removes the temporary files and leaves earlier outputs untouched.
+    """
+    token = uuid.uuid4().hex[:8]
+    staged: list[tuple[Path, Path]] = []
+    try:
+        for final, write in writers.items():
+            tmp = final.with_name(f".{token}.{final.name}")
+            staged.append((tmp, final))
+            write(tmp)
+        for tmp, final in staged:
+            os.replace(tmp, final)
+    finally:
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
+
+
+def _run_register(args) -> dict:
+    from monai_igg.geodesic import EnergyDriftWarning, FluidMetric, register
+
+    names = ["v0.nii.gz", "warped.nii.gz", "detjac.nii.gz", "overview.png", "summary.json"]
+    if args.demo:
+        names += ["source.nii.gz", "target.nii.gz"]
+        inputs = {}
+    else:
+        if not args.source or not args.target:
+            raise ValueError("give SOURCE and TARGET NIfTI paths, or --demo")
+        inputs = {"source": args.source, "target": args.target}
+    out = Path(args.out)
+    paths = dict(zip(names, _check_outputs(out, names, inputs)))
+    device = _resolve_device(args.device)
     if args.demo:
         from monai_igg.data import demo_pair
 
@@ -122,8 +256,6 @@ def _run_register(args) -> dict:
         target = pair["target"].as_tensor()[0].numpy().astype(np.float32)
         true_v0 = pair["v0"].numpy()
     else:
-        if not args.source or not args.target:
-            raise ValueError("give SOURCE and TARGET NIfTI paths, or --demo")
         source, affine = _load_nifti(args.source, "source")
         target, _ = _load_nifti(args.target, "target")
         if source.shape != target.shape:
@@ -131,10 +263,9 @@ def _run_register(args) -> dict:
                 f"source {args.source} has shape {source.shape} but target {args.target} has shape {target.shape}; "
                 "resample both onto one grid first (e.g. monai_igg.transforms affine alignment)."
             )
-    out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write_test"
+        probe = out / f".write_test.{uuid.uuid4().hex[:8]}"
         probe.write_text("")
         probe.unlink()
     except OSError as err:
@@ -146,35 +277,44 @@ def _run_register(args) -> dict:
         scale_lo, scale_hi = float(both.min()), float(np.percentile(both, 99.5))
         if scale_hi <= scale_lo:
             scale_hi = scale_lo + 1.0
-    device = torch.device(args.device)
     src = torch.from_numpy((source - scale_lo) / (scale_hi - scale_lo))[None, None].to(device)
     tgt = torch.from_numpy((target - scale_lo) / (scale_hi - scale_lo))[None, None].to(device)
     metric = FluidMetric(alpha=args.alpha, gamma=args.gamma, power=args.power)
-    res = register(
-        src,
-        tgt,
-        metric,
-        num_steps=args.num_steps,
-        sigma=args.sigma,
-        max_iter=args.max_iter,
-        method=args.method,
-        lr=args.lr,
-        progress=not args.quiet,
-    )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", EnergyDriftWarning)
+        res = register(
+            src,
+            tgt,
+            metric,
+            num_steps=args.num_steps,
+            sigma=args.sigma,
+            max_iter=args.max_iter,
+            method=args.method,
+            lr=args.lr,
+            progress=not args.quiet,
+        )
+    notes = []
+    for w in caught:  # the diverged-integration warning becomes a summary entry; others go out as usual
+        if issubclass(w.category, EnergyDriftWarning):
+            notes.append(str(w.message))
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     v0 = res.v0[0].movedim(0, -1).cpu().numpy()  # (*S, D): NIfTI vector convention, components last
     warped = res.warped[0, 0].cpu().numpy() * (scale_hi - scale_lo) + scale_lo
     detjac = res.detjac[0, 0].cpu().numpy()
     if v0.ndim == 3:  # 2D: NIfTI wants (X, Y, Z=1, D) for a vector image
         v0 = v0[:, :, None, :]
-    _save_nifti(v0, affine, out / "v0.nii.gz")
-    _save_nifti(warped, affine, out / "warped.nii.gz")
-    _save_nifti(detjac, affine, out / "detjac.nii.gz")
-    if args.demo:
-        _save_nifti(source, affine, out / "source.nii.gz")
-        _save_nifti(target, affine, out / "target.nii.gz")
-    _overview_png(source, target, warped, detjac, out / "overview.png")
+    folded_voxels = int((detjac <= 0).sum())
+    folded_fraction = folded_voxels / detjac.size
+    if folded_voxels:
+        notes.append(
+            f"{100 * folded_fraction:.2f} % of the voxels are folded (DetJac <= 0, min {float(detjac.min()):.3g}): "
+            "phi_1 is not a diffeomorphism; use a smoother metric (larger --alpha / --power), a larger --sigma "
+            "or more --num-steps."
+        )
     before = float(((src - tgt) ** 2).sum())
     summary = {
+        "status": "folded" if folded_voxels else "registered",
         "source": "demo" if args.demo else str(args.source),
         "target": "demo" if args.demo else str(args.target),
         "shape": list(source.shape),
@@ -185,34 +325,69 @@ def _run_register(args) -> dict:
         "image_error_ratio": float(res.image_error[0]) / max(before, 1e-12),
         "detjac_min": float(detjac.min()),
         "detjac_max": float(detjac.max()),
-        "folding_fraction": float((detjac <= 0).mean()),
+        "folded_fraction": folded_fraction,
+        "folded_voxels": folded_voxels,
+        "folding_fraction": folded_fraction,  # the name of the first releases, kept for existing readers
+        "warnings": notes,
         "metric": metric.config(),
         "sigma": args.sigma,
+        "lr": args.lr,
         "num_steps": args.num_steps,
         "method": args.method,
     }
     if args.demo:
         est = res.v0[0].cpu().numpy()
         summary["v0_relative_error_vs_ground_truth"] = float(np.linalg.norm(est - true_v0) / np.linalg.norm(true_v0))
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+
+    writers: dict[Path, Callable[[Path], None]] = {
+        paths["v0.nii.gz"]: lambda p: _save_nifti(v0, affine, p),
+        paths["warped.nii.gz"]: lambda p: _save_nifti(warped, affine, p),
+        paths["detjac.nii.gz"]: lambda p: _save_nifti(detjac, affine, p),
+        paths["overview.png"]: lambda p: _overview_png(source, target, warped, detjac, p),
+        paths["summary.json"]: lambda p: p.write_text(json.dumps(summary, indent=2)),
+    }
+    if args.demo:
+        writers[paths["source.nii.gz"]] = lambda p: _save_nifti(source, affine, p)
+        writers[paths["target.nii.gz"]] = lambda p: _save_nifti(target, affine, p)
+    _write_all(writers)
     return summary
 
 
+def _one_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return text[0] if text else type(err).__name__
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status (see the module docstring)."""
+    from monai_igg.geodesic import NonFiniteError
+
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         if args.command == "register":
             summary = _run_register(args)
+            for note in summary["warnings"]:
+                print(f"warning: {note}", file=sys.stderr)
             print(
-                f"registered {summary['source']} -> {summary['target']}: image error x"
+                f"{summary['status']} {summary['source']} -> {summary['target']}: image error x"
                 f"{summary['image_error_ratio']:.3f}, DetJac in [{summary['detjac_min']:.3f}, "
-                f"{summary['detjac_max']:.3f}], outputs in {args.out}"
+                f"{summary['detjac_max']:.3f}], folded {100 * summary['folded_fraction']:.2f} %, outputs in {args.out}"
             )
+            if summary["status"] == "folded":
+                return EXIT_FOLDED
+    except NonFiniteError as err:
+        option = _OPTION_OF.get(err.parameter or "")
+        hint = f" [option {option} {getattr(args, err.parameter)}]" if option else ""
+        print(f"error: {_one_line(err)}{hint}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except (ValueError, FileNotFoundError, PermissionError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    return 0
+        print(f"error: {_one_line(err)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except (OSError, RuntimeError, MemoryError) as err:  # disk full, out of (GPU) memory, backend failures
+        print(f"error: {type(err).__name__}: {_one_line(err)}", file=sys.stderr)
+        return EXIT_FAILED
+    return EXIT_OK
 
 
 if __name__ == "__main__":

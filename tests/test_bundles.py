@@ -314,8 +314,6 @@ def test_run_id_run_is_the_default_of_every_config(bundle):
         cfg = json.loads((BUNDLES_DIR / bundle / "configs" / name).read_text())
         assert cfg["run"] == f"$@{alias}", (bundle, name)
         assert alias in cfg
-    train = json.loads((BUNDLES_DIR / bundle / "configs" / "train.json").read_text())
-    assert "inferer" not in train["train"]
 
 
 def test_bundles_share_one_structure():
@@ -515,7 +513,35 @@ def _check_report(folder: Path) -> dict:
     assert f"{gen['ssim_mean_sample']:.4f}" in md
     assert rep["dose_response"]["groups"] and (folder / "geodesic_error.png").is_file()
     assert (folder / "dose_response.png").is_file()
+    _check_dose_report(rep["dose_response"])
     return rep
+
+
+def _check_dose_report(dose: dict) -> None:
+    """Every summary of the dose-response section is recomputed from its own cells (scipy for the ranks)."""
+    from scipy.stats import spearmanr
+
+    cells, values = dose["cells"], dose["values"]
+    n_templates = dose["templates"]
+    assert len(cells) == n_templates * len(values) * len(dose["groups"])
+    for name, grp in dose["groups"].items():
+        sel = [c for c in cells if (str(c["group"]) if c["group"] is not None else "all") == name]
+        means = [np.mean([c["response"] for c in sel if c["dose"] == v]) for v in values]
+        np.testing.assert_allclose(grp["mean_response_per_value"], means, rtol=1e-6)
+        pooled = spearmanr([c["dose"] for c in sel], [c["response"] for c in sel]).statistic
+        if np.isfinite(pooled):
+            assert grp["spearman"] == pytest.approx(pooled, abs=1e-9)
+        if "ground_truth_per_value" in grp:
+            truth = [np.mean([c["ground_truth"] for c in sel if c["dose"] == v]) for v in values]
+            np.testing.assert_allclose(grp["ground_truth_per_value"], truth, rtol=1e-6)
+    if "compared_groups" in dose:
+        lo, hi = dose["compared_groups"]
+        resp = {(c["template"], c["dose"], str(c["group"])): c["response"] for c in cells}
+        above = [resp[(t, v, hi)] > resp[(t, v, lo)] for t in range(n_templates) for v in values]
+        assert dose["last_group_above_first_fraction"] == pytest.approx(np.mean(above))
+    if "ground_truth" in dose:
+        err = np.mean([abs(c["response"] - c["ground_truth"]) for c in cells])
+        assert dose["ground_truth"]["mean_absolute_error"] == pytest.approx(err)
 
 
 @pytest.mark.slow

@@ -219,7 +219,8 @@ def test_oasis_missing_image_and_unknown_diagnosis(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"line 3 \(subject 'S1', session 'S1_MR_d0100'\).*b\.nii\.gz"):
         oasis_datalist(csv, tmp_path / "imgs", tmp_path / "o.json")
     csv.write_text(OASIS_HEADER + "S1,S1_MR_d0000,0,70,F,FTD,a.nii.gz\n")
-    with pytest.raises(ValueError, match=r"line 2: unknown diagnosis 'FTD'; allowed labels are \['CN', 'MCI', 'AD'\]"):
+    msg = r"line 2, column 'dx1': unknown diagnosis 'FTD'; allowed labels are \['CN', 'MCI', 'AD'\]"
+    with pytest.raises(ValueError, match=msg):
         read_sessions_csv(csv)
 
 

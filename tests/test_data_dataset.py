@@ -51,8 +51,9 @@ def test_items_covariates_text_and_ground_truth(tmp_path):
     assert len(ds) == 3
     assert ds.covariate_names == [
         "interval_years",
-        "age_scaled",
-        "sex_male",
+        "age",
+        "sex_F",
+        "sex_M",
         "diagnosis_CN",
         "diagnosis_MCI",
         "diagnosis_AD",
@@ -60,7 +61,9 @@ def test_items_covariates_text_and_ground_truth(tmp_path):
     it = ds[1]
     assert it["source"].shape == (1, 12, 10) and it["target"].shape == (1, 12, 10)
     assert np.allclose(it["source"].affine.numpy(), AFFINE)  # the affine travels with the image
-    assert torch.equal(it["covariates"], torch.tensor([2.0, -0.5, 0.0, 0.0, 1.0, 0.0]))
+    # the same centring and scale as the model's covariate tokens (networks.covariates): interval / 5,
+    # (age - 75) / 10, one-hot sex and diagnosis
+    assert torch.allclose(it["covariates"], torch.tensor([0.4, -1.0, 1.0, 0.0, 0.0, 1.0, 0.0]))
     assert it["text"] == "65-year-old female, mild cognitive impairment; follow-up after 2.0 years"
     assert ds[2]["text"] == "custom instruction"
     assert it["velocity"].shape == (4, 2, 12, 10)

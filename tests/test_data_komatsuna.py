@@ -170,11 +170,11 @@ def test_plants_are_deterministic_and_cached(plants, tmp_path):
 def test_plant_datalist_feeds_the_dataset(plants):
     root, gt = plants
     ds = LongitudinalDataset(root / "datalist.json", cache_rate=0.0)
-    assert ds.task == "plant" and ds.covariate_names == ["interval_scaled"]
+    assert ds.task == "plant" and ds.covariate_names == ["interval_hours"]
     assert len(ds) == 2 * 5
     item = ds[1]
     assert item["source"].shape == (3, 64, 64) and item["source_label"].shape == (1, 64, 64)
-    assert float(item["covariates"][0]) == pytest.approx(item["interval_hours"] / 24.0)
+    assert float(item["covariates"][0]) == pytest.approx(item["interval_hours"] / 48.0)  # PLANT_COVARIATES
     assert "16 hours" in item["text"]
     # leaf ids agree between the two frames of a pair (one palette per pair)
     s, t = item["source_label"][0].numpy(), item["target_label"][0].numpy()

@@ -129,7 +129,7 @@ def test_cohort_feeds_the_dataset(cohorts):
     assert it["source"].shape == (1, 64, 64) and it["velocity"].shape == (6, 2, 64, 64)
     assert it["v0"].shape == (2, 64, 64)
     assert "Alzheimer's disease" in it["text"]
-    assert float(it["covariates"][0]) == pytest.approx(it["interval_years"])
+    assert float(it["covariates"][0]) == pytest.approx(it["interval_years"] / 5.0)  # DEFAULT_COVARIATES scale
     assert it["covariates"][-1] == 1.0  # one-hot AD
     zooms = torch.linalg.norm(it["source"].affine[:3, :3], dim=0)[:2]
     assert torch.allclose(zooms.double(), torch.tensor([3.0, 3.0], dtype=torch.float64))

@@ -83,3 +83,15 @@ def test_upsampling_is_allowed_and_smooth():
     img = load_template(2, 256, keys=("image",))["image"][0].numpy()
     assert img.shape == (256, 256)
     assert np.isfinite(img).all()
+    half = load_template(2, 128, keys=("image",))["image"][0].numpy()
+    # the same anatomy: 2x2 block means of the 256 grid reproduce the 128 grid
+    blocks = img.reshape(128, 2, 128, 2).mean((1, 3))
+    assert np.corrcoef(blocks.ravel(), half.ravel())[0, 1] > 0.99
+    # smooth, not blocky: nearest-neighbour doubling of the 128 image has about 3x the curvature
+    # (mean |second difference|); a smooth interpolation stays well below it
+    nearest = half.repeat(2, 0).repeat(2, 1)
+
+    def curvature(x):
+        return np.abs(np.diff(x, 2, axis=0)).mean() + np.abs(np.diff(x, 2, axis=1)).mean()
+
+    assert curvature(img) < 0.6 * curvature(nearest)

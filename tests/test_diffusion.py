@@ -4,8 +4,9 @@ learned null embeddings, empty text, normalisation buffers and bad input."""
 import pytest
 import torch
 
+from monai_igg.networks.covariates import DEFAULT_COVARIATES
 from monai_igg.networks.diffusion import LatentGeodesicDiffusion, template_gradient
-from monai_igg.networks.text import DEFAULT_COVARIATES, TextEmbedding
+from monai_igg.networks.text import TextEmbedding
 
 E = 6
 

@@ -6,7 +6,8 @@ from monai.networks.schedulers import DDIMScheduler, DDPMScheduler
 
 from monai_igg.networks.diffusion import LatentGeodesicDiffusion
 from monai_igg.networks.ema import ExponentialMovingAverage
-from monai_igg.networks.guidance import build_scheduler, dual_guidance, guided_noise, set_inference_timesteps
+from monai_igg.networks.guidance import dual_guidance, guided_noise
+from monai_igg.networks.schedulers import StridedDDIMScheduler, build_scheduler, set_inference_timesteps
 from monai_igg.networks.text import TextEmbedding
 
 
@@ -83,6 +84,15 @@ def test_schedulers_and_timesteps():
     assert torch.equal(ts[:-1] - stride, ts[1:]) and int(ts[-1]) - stride == -1
     ts = set_inference_timesteps(build_scheduler("ddim", 20), 3)  # 3 does not divide 20
     assert ts.tolist() == [17, 11, 5]
+    # the subclass's own set_timesteps gives the strides; MONAI's spacing does not, and a plain MONAI
+    # DDIMScheduler given by a user gets the strided timesteps from set_inference_timesteps
+    strided = build_scheduler("ddim", 20)
+    assert isinstance(strided, StridedDDIMScheduler)
+    strided.set_timesteps(3)
+    plain = DDIMScheduler(num_train_timesteps=20)
+    plain.set_timesteps(3)
+    assert strided.timesteps.tolist() == [17, 11, 5] and plain.timesteps.tolist() != [17, 11, 5]
+    assert set_inference_timesteps(plain, 3).tolist() == [17, 11, 5]
     with pytest.raises(ValueError, match="name"):
         build_scheduler("euler")
     with pytest.raises(ValueError, match="num_inference_steps"):

@@ -10,9 +10,10 @@ from monai_igg.engines.sampler import IGGSampler, RunningMoments
 from monai_igg.engines.writers import save_confidence_png, save_gif, save_montage_png, save_samples_nifti
 from monai_igg.geodesic import FluidMetric, jacobian_determinant
 from monai_igg.networks.autoencoder import NeurEPDiffAutoencoder
+from monai_igg.networks.covariates import DEFAULT_COVARIATES
 from monai_igg.networks.diffusion import LatentGeodesicDiffusion
-from monai_igg.networks.guidance import build_scheduler
-from monai_igg.networks.text import DEFAULT_COVARIATES, PrecomputedTextEncoder
+from monai_igg.networks.schedulers import build_scheduler
+from monai_igg.networks.text import PrecomputedTextEncoder
 
 S = (16, 16)
 

@@ -6,14 +6,17 @@
     python -m monai_igg.data komatsuna-datalist --root DIR --out datalist.json
     python -m monai_igg.data export-template --spatial-dims 2 --size 128 --out DIR
 
-Errors in the inputs (missing columns or files, unknown labels, corrupt files) print one line naming
-the problem and exit with status 2.
+Bad options (``--noise-std nan``, a fraction outside [0, 1), ...) are refused before any work with
+argparse's usage message naming the option; errors in the inputs (missing columns or files, unknown
+labels, corrupt files) print one line ``error: ...`` naming the problem. Both exit with status 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import codecs
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Optional, Sequence
@@ -23,42 +26,82 @@ from .io import DataLoadError
 __all__ = ["main", "build_parser"]
 
 
+def _int_at_least(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text!r}")
+        return value
+
+    parse.__name__ = f"integer >= {minimum}"
+    return parse
+
+
+def _number(minimum: float | None = None, strict: bool = False, below: float | None = None):
+    """A finite float in a range; ``nan`` and ``inf`` (which ``float`` accepts) are refused."""
+    bound = [f"{'>' if strict else '>='} {minimum:g}"] if minimum is not None else []
+    bound += [f"< {below:g}"] if below is not None else []
+    what = "a finite number" + (" " + " and ".join(bound) if bound else "")
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
+        ok = math.isfinite(value)
+        ok = ok and (minimum is None or (value > minimum if strict else value >= minimum))
+        ok = ok and (below is None or value < below)
+        if not ok:
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
+        return value
+
+    parse.__name__ = what
+    return parse
+
+
 def _fractions(args) -> tuple:
     val, test = float(args.val_fraction), float(args.test_fraction)
     return (1.0 - val - test, val, test)
 
 
 def _add_split(p: argparse.ArgumentParser, val: float, test: float) -> None:
-    p.add_argument("--val-fraction", type=float, default=val, help="fraction of subjects for validation")
-    p.add_argument("--test-fraction", type=float, default=test, help="fraction of subjects for test")
+    fraction = _number(0.0, below=1.0)
+    p.add_argument("--val-fraction", type=fraction, default=val, help="fraction of subjects for validation")
+    p.add_argument("--test-fraction", type=fraction, default=test, help="fraction of subjects for test")
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m monai_igg.data", description="monai-igg data tools")
     sub = parser.add_subparsers(dest="command", required=True)
+    count = _int_at_least(1)
+    seed = _int_at_least(0)
+    hours = _number(0.0, strict=True)
 
     p = sub.add_parser("simulate-brain", help="simulate a longitudinal brain cohort with ground-truth geodesics")
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--spatial-dims", type=int, default=2, choices=(2, 3))
-    p.add_argument("--size", type=int, default=64)
-    p.add_argument("--num-subjects", type=int, default=8)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--num-steps", type=int, default=10, help="geodesic time steps T")
+    p.add_argument("--size", type=_int_at_least(8), default=64)
+    p.add_argument("--num-subjects", type=count, default=8)
+    p.add_argument("--seed", type=seed, default=0)
+    p.add_argument("--num-steps", type=count, default=10, help="geodesic time steps T")
     p.add_argument("--method", default="rk4", choices=("euler", "rk4", "lagrangian"), help="EPDiff integrator")
-    p.add_argument("--num-followups", type=int, nargs=2, default=(1, 3), metavar=("MIN", "MAX"))
-    p.add_argument("--noise-std", type=float, default=0.01)
+    p.add_argument("--num-followups", type=count, nargs=2, default=(1, 3), metavar=("MIN", "MAX"))
+    p.add_argument("--noise-std", type=_number(0.0), default=0.01, help="Rician noise level (0: none)")
     p.add_argument("--no-velocities", action="store_true", help="do not write the full geodesics")
     p.add_argument("--overwrite", action="store_true", help="regenerate even if a matching cohort exists")
     _add_split(p, 0.1, 0.1)
 
     p = sub.add_parser("simulate-plants", help="procedural rosette growth in the Komatsuna layout")
     p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--num-plants", type=int, default=3)
-    p.add_argument("--size", type=int, default=128)
-    p.add_argument("--num-days", type=int, default=3)
-    p.add_argument("--steps-per-day", type=int, default=6)
-    p.add_argument("--hours-per-step", type=float, default=4.0)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--num-plants", type=count, default=3)
+    p.add_argument("--size", type=_int_at_least(16), default=128)
+    p.add_argument("--num-days", type=count, default=3)
+    p.add_argument("--steps-per-day", type=count, default=6)
+    p.add_argument("--hours-per-step", type=hours, default=4.0)
+    p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--overwrite", action="store_true")
     _add_split(p, 0.0, 0.0)
 
@@ -66,26 +109,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--csv", required=True, type=Path)
     p.add_argument("--root", required=True, type=Path, help="folder that relative image paths are relative to")
     p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--no-check-files", action="store_true", help="do not require the images to exist")
     p.add_argument("--diagnosis-labels", default="CN,MCI,AD", help="comma-separated vocabulary")
+    p.add_argument("--encoding", default="utf-8-sig", help="text encoding of the CSV (e.g. latin-1)")
     _add_split(p, 0.1, 0.1)
 
     p = sub.add_parser("komatsuna-datalist", help="(frame, later frame, hours) datalist from a Komatsuna folder")
     p.add_argument("--root", required=True, type=Path, help="folder holding multi_label/")
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--pairing", default="first", choices=("first", "consecutive", "all"))
-    p.add_argument("--hours-per-day", type=float, default=24.0, help="hours per CCC unit")
-    p.add_argument("--hours-per-step", type=float, default=4.0, help="hours per DD unit")
-    p.add_argument("--max-interval-hours", type=float, default=None)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--hours-per-day", type=hours, default=24.0, help="hours per CCC unit")
+    p.add_argument("--hours-per-step", type=hours, default=4.0, help="hours per DD unit")
+    p.add_argument("--max-interval-hours", type=hours, default=None)
+    p.add_argument("--seed", type=seed, default=0)
     _add_split(p, 0.0, 0.0)
 
     p = sub.add_parser("export-template", help="write the embedded MNI template maps at a size as NIfTI")
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--spatial-dims", type=int, default=2, choices=(2, 3))
-    p.add_argument("--size", type=int, default=None)
+    p.add_argument("--size", type=_int_at_least(4), default=None)
     return parser
+
+
+def _check_args(parser: argparse.ArgumentParser, args) -> None:
+    """Checks that involve several options, done before any work (``parser.error``: usage line, exit 2)."""
+    if hasattr(args, "val_fraction") and args.val_fraction + args.test_fraction >= 1.0:
+        parser.error(
+            f"--val-fraction + --test-fraction must be < 1 so that training keeps subjects, got "
+            f"{args.val_fraction:g} + {args.test_fraction:g}"
+        )
+    if args.command == "simulate-brain" and args.num_followups[0] > args.num_followups[1]:
+        parser.error(f"--num-followups MIN MAX needs MIN <= MAX, got {args.num_followups[0]} {args.num_followups[1]}")
+    if args.command == "simulate-plants" and args.steps_per_day * args.hours_per_step > 24.0 + 1e-9:
+        parser.error(
+            f"--steps-per-day * --hours-per-step must be <= 24 h, got {args.steps_per_day} * {args.hours_per_step:g}"
+        )
+    if args.command == "oasis-datalist":
+        labels = [s.strip() for s in args.diagnosis_labels.split(",") if s.strip()]
+        if not labels or len(set(labels)) != len(labels):
+            parser.error(f"--diagnosis-labels must be distinct comma-separated labels, got {args.diagnosis_labels!r}")
+        try:
+            codecs.lookup(args.encoding)
+        except LookupError:
+            parser.error(f"--encoding: unknown text encoding {args.encoding!r}")
 
 
 def _run(args) -> str:
@@ -136,6 +203,7 @@ def _run(args) -> str:
             seed=args.seed,
             check_files=not args.no_check_files,
             diagnosis_labels=labels,
+            encoding=args.encoding,
         )
         counts = ", ".join(f"{k}: {len(v)}" for k, v in splits.items())
         return f"{args.out}: {counts}"
@@ -172,10 +240,24 @@ def _run(args) -> str:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run the command line.
+
+    Args:
+        argv: the arguments (None: ``sys.argv[1:]``).
+
+    Returns:
+        the exit status: 0 on success (also for ``--help``); 2 for a bad option (argparse prints the usage
+        and the option at fault) or bad input (one ``error: ...`` line on stderr).
+    """
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        _check_args(parser, args)
+    except SystemExit as e:  # return the status like every other outcome, so callers need not catch it
+        return e.code if isinstance(e.code, int) else 2
     try:
         print(_run(args))
-    except (ValueError, FileNotFoundError, DataLoadError) as e:
+    except (ValueError, OSError, DataLoadError) as e:  # OSError: unreadable / unwritable paths, full disk
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

@@ -27,11 +27,14 @@ Relative paths are relative to the datalist's folder (MONAI's convention). Empty
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import shutil
+import uuid
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Union
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
@@ -50,6 +53,14 @@ __all__ = [
     "write_datalist",
     "load_longitudinal_datalist",
     "split_subjects",
+    "check_int",
+    "check_real",
+    "check_split_fractions",
+    "check_replaceable_folder",
+    "file_sizes",
+    "manifest_matches",
+    "write_text_atomic",
+    "staged_folder",
 ]
 
 PathLike = Union[str, os.PathLike]
@@ -148,6 +159,82 @@ def _finite_number(value: Any, key: str, where: str) -> float:
     return x
 
 
+def check_int(value: Any, name: str, minimum: int | None = None) -> int:
+    """Return ``value`` as an int, or raise naming ``name`` (bools and non-integral floats are refused).
+
+    Raises:
+        ValueError: not an integer, or below ``minimum``.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"`{name}` must be an integer, got {value!r}.")
+    if minimum is not None and value < minimum:
+        raise ValueError(f"`{name}` must be an integer >= {minimum}, got {value!r}.")
+    return int(value)
+
+
+def check_real(
+    value: Any, name: str, minimum: float | None = None, maximum: float | None = None, strict: bool = False
+) -> float:
+    """Return ``value`` as a finite float in ``[minimum, maximum]``, or raise naming ``name``.
+
+    Args:
+        value: the number.
+        name: the argument's name, for the message.
+        minimum: lower bound (None: none).
+        maximum: upper bound (None: none).
+        strict: the lower bound is excluded (``> minimum``).
+
+    Raises:
+        ValueError: not a number, NaN / inf, or out of range.
+    """
+    bound = ""
+    if minimum is not None:
+        bound += f" {'>' if strict else '>='} {minimum:g}"
+    if maximum is not None:
+        bound += f"{' and' if bound else ''} <= {maximum:g}"
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        x = float("nan")
+    if isinstance(value, bool) or isinstance(value, str) or not math.isfinite(x):
+        raise ValueError(f"`{name}` must be a finite number{bound}, got {value!r}.")
+    if (minimum is not None and (x <= minimum if strict else x < minimum)) or (maximum is not None and x > maximum):
+        raise ValueError(f"`{name}` must be a finite number{bound}, got {value!r}.")
+    return x
+
+
+def check_split_fractions(fractions: Any, name: str = "fractions") -> tuple:
+    """Validate subject-level split fractions ``(training, validation, test)`` before any work is done.
+
+    Validation and test each lie in ``[0, 1)``, their sum is < 1 (training keeps some subjects), and the
+    three sum to 1.
+
+    Args:
+        fractions: the three fractions.
+        name: the argument's name, for the message.
+
+    Returns:
+        the fractions as a tuple of floats.
+
+    Raises:
+        ValueError: any other value; the message names ``name``.
+    """
+    try:
+        fr = tuple(float(f) for f in fractions)
+    except (TypeError, ValueError):
+        raise ValueError(f"`{name}` must be 3 numbers (training, validation, test), got {fractions!r}.") from None
+    if len(fr) != 3 or not all(math.isfinite(f) for f in fr):
+        raise ValueError(f"`{name}` must be 3 finite numbers (training, validation, test), got {fractions!r}.")
+    if not all(0.0 <= f < 1.0 for f in fr[1:]) or fr[1] + fr[2] >= 1.0:
+        raise ValueError(
+            f"`{name}`: validation and test must each be in [0, 1) and sum to < 1 (training needs subjects), "
+            f"got {fractions!r}."
+        )
+    if not math.isclose(sum(fr), 1.0, abs_tol=1e-6):
+        raise ValueError(f"`{name}` must sum to 1, got {fractions!r} (sum {sum(fr):g}).")
+    return fr
+
+
 def validate_entry(
     entry: Mapping[str, Any],
     index: Optional[int] = None,
@@ -242,6 +329,178 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def _non_finite(value: Any, where: str) -> Optional[str]:
+    """The location of the first NaN / inf inside ``value`` (nested lists / dicts), or None."""
+    if isinstance(value, (float, np.floating)) and not math.isfinite(float(value)):
+        return where
+    if isinstance(value, Mapping):
+        for k, v in value.items():
+            hit = _non_finite(v, f"{where}[{k!r}]")
+            if hit:
+                return hit
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            hit = _non_finite(v, f"{where}[{i}]")
+            if hit:
+                return hit
+    return None
+
+
+def write_text_atomic(path: PathLike, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file in the same folder, renamed over ``path``.
+
+    A reader (or a crash) never sees a half-written file: ``os.replace`` is atomic on one filesystem.
+
+    Args:
+        path: the file (parent folders are created).
+        text: its content (UTF-8).
+
+    Returns:
+        ``path``.
+
+    Raises:
+        ValueError: ``path`` is an existing folder.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"'{path}' is a folder; give the path of a file to write.")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # not tempfile.mkstemp: its files are private (0600); this one gets the usual umask permissions
+    tmp = path.parent / f".{path.name}.{uuid.uuid4().hex}.partial"
+    try:
+        with open(tmp, "x", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def file_sizes(folder: PathLike) -> Dict[str, int]:
+    """``relative path -> size in bytes`` of every file under ``folder`` (the manifest of a generated set)."""
+    folder = Path(folder)
+    return {p.relative_to(folder).as_posix(): p.stat().st_size for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def manifest_matches(folder: PathLike, sizes: Any, referenced: Sequence[str] = ()) -> bool:
+    """True when every file of the manifest ``sizes`` is in ``folder`` with its recorded size.
+
+    Args:
+        folder: the generated folder.
+        sizes: ``relative path -> bytes`` as written by the generator (anything else: False).
+        referenced: relative paths the datalist refers to; each must be in the manifest.
+    """
+    if not isinstance(sizes, dict) or not sizes:
+        return False
+    folder = Path(folder)
+    if any(r not in sizes for r in referenced):
+        return False
+    for rel, n in sizes.items():
+        p = folder / rel
+        try:
+            if not p.is_file() or p.stat().st_size != n:
+                return False
+        except OSError:
+            return False
+    return True
+
+
+def _foreign_names(folder: Path, owned: Callable[[str], bool]) -> List[str]:
+    return sorted(n for n in os.listdir(folder) if not owned(n))
+
+
+def check_replaceable_folder(folder: PathLike, owned: Callable[[str], bool], name: str = "out_dir") -> None:
+    """Refuse to replace a folder that holds anything a generator did not write.
+
+    Args:
+        folder: the output folder (absent is fine).
+        owned: ``name -> bool``, True for the top-level names the generator writes.
+        name: the argument's name, for the message.
+
+    Raises:
+        ValueError: ``folder`` is a file, or holds other entries (listed).
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        return
+    if not folder.is_dir():
+        raise ValueError(f"`{name}` '{folder}' exists and is not a folder.")
+    foreign = _foreign_names(folder, owned)
+    if foreign:
+        raise ValueError(
+            f"`{name}` '{folder}' holds entries this generator did not write ({foreign[:5]}"
+            f"{' ...' if len(foreign) > 5 else ''}); regenerating would replace the whole folder, so use a new "
+            f"or empty folder."
+        )
+
+
+def _unique_folder(target: Path, kind: str) -> Path:
+    # not tempfile.mkdtemp: its folders are private (0700), and the staged one becomes the output folder
+    folder = target.parent / f".{target.name}.{kind}-{uuid.uuid4().hex}"
+    folder.mkdir()
+    return folder
+
+
+@contextlib.contextmanager
+def staged_folder(
+    target: PathLike, owned: Callable[[str], bool], reuse: Callable[[], bool], name: str = "out_dir"
+) -> Iterator[Path]:
+    """Generate into a fresh folder beside ``target`` and put it in place of ``target`` only when complete.
+
+    The body writes into the yielded folder; on success it is renamed onto ``target`` (a previous content
+    is first renamed aside, then deleted), on an exception it is deleted, so ``target`` only ever holds a
+    complete output. The staging folder (``.<name>.partial-*``) lies in ``target``'s parent, so the final
+    rename stays on one filesystem. When another process installed an output meanwhile and ``reuse()``
+    accepts it, the staged copy is dropped instead, so that the files a concurrent reader opened are not
+    replaced under it.
+
+    Args:
+        target: the output folder.
+        owned: see :func:`check_replaceable_folder`.
+        reuse: True when ``target`` now holds a valid output for the same parameters.
+        name: the argument's name, for messages.
+
+    Yields:
+        the staging folder.
+
+    Raises:
+        ValueError: ``target`` is not replaceable (see :func:`check_replaceable_folder`).
+    """
+    target = Path(os.path.realpath(target))  # a symlinked output folder: replace the folder it points to
+    check_replaceable_folder(target, owned, name)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    stage = _unique_folder(target, "partial")
+    try:
+        yield stage
+        if reuse():
+            shutil.rmtree(stage, ignore_errors=True)
+            return
+        check_replaceable_folder(target, owned, name)
+        old = None
+        if target.exists():
+            old = _unique_folder(target, "old")
+            try:
+                os.replace(target, old)  # replaces the empty placeholder ``old`` (POSIX)
+            except FileNotFoundError:  # another process moved it meanwhile
+                os.rmdir(old)
+                old = None
+            except OSError:  # Windows cannot replace a folder: move it into the placeholder instead
+                old = Path(shutil.move(str(target), str(old / target.name))).parent
+        try:
+            os.rename(stage, target)
+        except OSError:
+            if not reuse():  # not a concurrent install of the same output: a real failure
+                raise
+            shutil.rmtree(stage, ignore_errors=True)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+
+
 def write_datalist(
     path: PathLike,
     training: Iterable[Mapping[str, Any]],
@@ -266,10 +525,9 @@ def write_datalist(
         the path written.
 
     Raises:
-        ValueError: ``metadata`` uses a split name as a key.
+        ValueError: ``metadata`` uses a split name as a key, a value is NaN or inf, or ``path`` is a folder.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     root = path.parent
     doc: Dict[str, Any] = {}
     for k, v in (metadata or {}).items():
@@ -281,8 +539,26 @@ def write_datalist(
         if name == "training" or items:
             doc[name] = items
             doc[f"num{name.capitalize()}"] = len(items)
-    path.write_text(json.dumps(doc, indent=2) + "\n")
-    return path
+    # NaN / inf are not JSON: other readers reject them, and a datalist that cannot be read back is a
+    # failure discovered too late, so refuse them here, naming the value
+    bad = _non_finite(doc, "")
+    if bad:
+        raise ValueError(f"datalist '{path}': value {bad} is not finite (NaN or inf), which JSON cannot hold.")
+    return write_text_atomic(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _unique_keys(pairs: List[tuple]) -> Dict[str, Any]:
+    # ``json`` keeps the last of repeated keys silently; in a datalist that hides an edit gone wrong
+    seen: Dict[str, Any] = {}
+    for k, v in pairs:
+        if k in seen:
+            raise _DuplicateKey(f"key {k!r} appears twice in one object (the first value would be dropped).")
+        seen[k] = v
+    return seen
 
 
 def load_longitudinal_datalist(
@@ -312,15 +588,20 @@ def load_longitudinal_datalist(
 
     Raises:
         FileNotFoundError: the datalist or a referenced file does not exist.
-        ValueError: invalid JSON, missing list key (the available keys are listed), invalid entry.
+        ValueError: invalid JSON (also: not UTF-8, a key repeated within one object), missing list key (the
+            available keys are listed), invalid entry.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"datalist '{path}' does not exist.")
     try:
-        doc = json.loads(path.read_text())
+        doc = json.loads(path.read_text(encoding="utf-8"), object_pairs_hook=_unique_keys)
+    except UnicodeDecodeError as e:
+        raise ValueError(f"datalist '{path}' is not UTF-8 text (byte {e.start}: {e.reason}).") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"datalist '{path}' is not valid JSON: {e}") from e
+    except _DuplicateKey as e:
+        raise ValueError(f"datalist '{path}': {e}") from None
     if not isinstance(doc, dict):
         raise ValueError(f"datalist '{path}' must hold a JSON object, got {type(doc).__name__}.")
     if data_list_key not in doc:

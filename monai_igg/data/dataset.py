@@ -17,26 +17,29 @@ corrupt file, e.g. a truncated ``.nii.gz`` (:class:`~monai_igg.data.io.DataLoadE
 (``DataLoadError``; or ``nan_policy="replace"`` to set them to ``nan_value``), source / target shapes that
 disagree after the transforms (``ValueError``).
 
-**Covariate encoding.** Brain (task ``"brain"``), length ``3 + len(diagnosis_labels)``::
+**Covariate encoding.** The specs come from their one owner, :mod:`monai_igg.networks.covariates`
+(the same centring and scale as the model's covariate tokens): a continuous covariate becomes
+``(x - center) / scale``, a categorical one a one-hot over its categories. Brain (task ``"brain"``)::
 
-    [interval_years, (age - age_center) / age_scale, sex (M = 1, F = 0), one-hot(diagnosis)...]
+    [interval_years / 5, (age - 75) / 10, sex_F, sex_M, diagnosis_CN, diagnosis_MCI, diagnosis_AD]
 
-(defaults ``age_center = 70``, ``age_scale = 10``; the one-hot follows ``diagnosis_labels``, default
-``CN, MCI, AD``). Plant (task ``"plant"``), length 1: ``[interval_hours / hours_scale]`` (default
-``hours_scale = 24``: the interval in days).
+(the diagnosis one-hot follows ``diagnosis_labels``, default the datalist's or ``CN, MCI, AD``). Plant
+(task ``"plant"``): ``[interval_hours / 48]``. Names in ``dataset.covariate_names``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Union
+from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import torch
 from monai.data import CacheDataset, MetaTensor, PersistentDataset
 from monai.transforms import Compose, MapTransform
 
+from ..networks.covariates import CovariateSpec, covariate_specs
 from ..transforms.text import BuildInstruction
 from .datalist import DEFAULT_DIAGNOSES, load_longitudinal_datalist, validate_entry
 from .io import NAN_POLICIES, DataLoadError, describe_entry, load_field, load_image
@@ -54,54 +57,59 @@ __all__ = [
 PathLike = Union[str, os.PathLike]
 
 
-def covariate_names(task: str = "brain", diagnosis_labels: Sequence[str] = DEFAULT_DIAGNOSES) -> List[str]:
-    """Names of the entries of :func:`encode_covariates`' vector."""
-    if task == "brain":
-        return ["interval_years", "age_scaled", "sex_male"] + [f"diagnosis_{d}" for d in diagnosis_labels]
-    if task == "plant":
-        return ["interval_scaled"]
-    raise ValueError(f"`task` must be 'brain' or 'plant', got {task!r}.")
+def _task_specs(task: str, diagnosis_labels: Sequence[str] | None, covariates: Any = None) -> list:
+    """The covariate specs of a task (its own vocabulary of diagnoses), or the given ones."""
+    if task not in ("brain", "plant"):
+        raise ValueError(f"`task` must be 'brain' or 'plant', got {task!r}.")
+    specs = [CovariateSpec.from_any(c) for c in (covariates if covariates is not None else covariate_specs(task))]
+    if diagnosis_labels is not None:
+        specs = [dataclasses.replace(c, categories=tuple(diagnosis_labels)) if c.name == "diagnosis" else c
+                 for c in specs]
+    return specs
+
+
+def covariate_names(task: str = "brain", diagnosis_labels: Sequence[str] | None = DEFAULT_DIAGNOSES,
+                    covariates: Any = None) -> list[str]:
+    """Names of the entries of :func:`encode_covariates`' vector (``name`` or ``name_category``)."""
+    out: list[str] = []
+    for c in _task_specs(task, diagnosis_labels, covariates):
+        out += [c.name] if c.kind == "continuous" else [f"{c.name}_{k}" for k in c.categories]
+    return out
 
 
 def encode_covariates(
     entry: Mapping[str, Any],
     task: str = "brain",
-    diagnosis_labels: Sequence[str] = DEFAULT_DIAGNOSES,
-    age_center: float = 70.0,
-    age_scale: float = 10.0,
-    hours_scale: float = 24.0,
+    diagnosis_labels: Sequence[str] | None = DEFAULT_DIAGNOSES,
+    covariates: Any = None,
 ) -> torch.Tensor:
     """Numeric covariate vector of an entry (encoding in the module docstring).
 
     Args:
-        entry: a validated entry (``sex`` in {"M", "F"}, ``diagnosis`` in ``diagnosis_labels``).
+        entry: a datalist entry with the task's covariate keys.
         task: ``"brain"`` or ``"plant"``.
-        diagnosis_labels: vocabulary for the one-hot part.
-        age_center, age_scale: age normalisation.
-        hours_scale: plant interval unit in hours.
+        diagnosis_labels: vocabulary for the diagnosis one-hot (None: the spec's).
+        covariates: the specs (:class:`~monai_igg.networks.covariates.CovariateSpec` or dicts); None: the
+            task's, :func:`monai_igg.networks.covariates.covariate_specs`.
 
     Returns:
-        float32 tensor ``(len(covariate_names(task, diagnosis_labels)),)``.
+        float32 tensor ``(len(covariate_names(task, diagnosis_labels, covariates)),)``; a missing continuous
+        value is NaN, a missing category an all-zero one-hot.
 
     Raises:
-        ValueError: unknown task, sex or diagnosis.
+        ValueError: unknown task, sex or diagnosis (naming the allowed labels).
     """
-    if task == "plant":
-        return torch.tensor([float(entry["interval_hours"]) / hours_scale], dtype=torch.float32)
-    if task != "brain":
-        raise ValueError(f"`task` must be 'brain' or 'plant', got {task!r}.")
-    labels = list(diagnosis_labels)
-    if entry["diagnosis"] not in labels:
-        raise ValueError(f"unknown diagnosis {entry['diagnosis']!r}; allowed labels are {labels}.")
-    if entry["sex"] not in ("M", "F"):
-        raise ValueError(f"sex must be 'M' or 'F', got {entry['sex']!r}.")
-    onehot = [1.0 if entry["diagnosis"] == d else 0.0 for d in labels]
-    vec = [
-        float(entry["interval_years"]),
-        (float(entry["age"]) - age_center) / age_scale,
-        1.0 if entry["sex"] == "M" else 0.0,
-        *onehot,
-    ]
+    vec: list[float] = []
+    for c in _task_specs(task, diagnosis_labels, covariates):
+        raw = next((entry[k] for k in (c.name, *c.aliases) if entry.get(k) is not None), None)
+        try:
+            value = c.encode_value(raw)
+        except ValueError as err:
+            raise ValueError(f"{err} (allowed labels are {list(c.categories)})") from err
+        if c.kind == "continuous":
+            vec.append((value - c.center) / c.scale)
+        else:
+            vec += [1.0 if value == k else 0.0 for k in range(len(c.categories))]
     return torch.tensor(vec, dtype=torch.float32)
 
 
@@ -148,7 +156,7 @@ class LoadLongitudinald(MapTransform):
         load_ground_truth: also load ``velocity`` / ``v0`` / ``detjac`` / label files when present.
         text_templates: instruction wording for :func:`build_text` (None: the packaged
             ``instruction_templates.json``; see :func:`monai_igg.transforms.load_instruction_templates`).
-        age_center, age_scale, hours_scale: covariate normalisation (:func:`encode_covariates`).
+        covariates: covariate specs for the ``covariates`` vector (:func:`encode_covariates`; None: the task's).
         dtype: floating dtype of images and fields.
     """
 
@@ -161,9 +169,7 @@ class LoadLongitudinald(MapTransform):
         nan_value: float = 0.0,
         load_ground_truth: bool = True,
         text_templates: Any = None,
-        age_center: float = 70.0,
-        age_scale: float = 10.0,
-        hours_scale: float = 24.0,
+        covariates: Any = None,
         dtype: torch.dtype = torch.float32,
     ) -> None:
         super().__init__(keys)
@@ -178,7 +184,7 @@ class LoadLongitudinald(MapTransform):
         self.load_ground_truth = load_ground_truth
         # built once: parsing the templates per item would sit on the data-loading hot path
         self.instruction = BuildInstruction(task, text_templates)
-        self.age_center, self.age_scale, self.hours_scale = age_center, age_scale, hours_scale
+        self.covariates = covariates
         self.dtype = dtype
 
     def _where(self, d: Mapping[str, Any], key: str) -> str:
@@ -223,9 +229,7 @@ class LoadLongitudinald(MapTransform):
             if isinstance(d.get("v0"), str):
                 d["v0"] = load_field(d["v0"], self._where(d, "v0"), squeeze_time=True, dtype=self.dtype)
         d["text"] = str(d["text"]) if d.get("text") else self.instruction(d)
-        d["covariates"] = encode_covariates(
-            d, self.task, self.diagnosis_labels, self.age_center, self.age_scale, self.hours_scale
-        )
+        d["covariates"] = encode_covariates(d, self.task, self.diagnosis_labels, self.covariates)
         return {k: v for k, v in d.items() if v is not None}  # None does not collate
 
 
@@ -263,7 +267,7 @@ class _LongitudinalMixin:
                 entries.append(v)
         self.task = task
         self.diagnosis_labels = diagnosis_labels
-        self.covariate_names = covariate_names(task, diagnosis_labels)
+        self.covariate_names = covariate_names(task, diagnosis_labels, loader_kwargs.get("covariates"))
         loader = LoadLongitudinald(task=task, diagnosis_labels=diagnosis_labels, **loader_kwargs)
         extra = [] if transform is None else list(transform) if isinstance(transform, (list, tuple)) else [transform]
         if len(extra) == 1 and isinstance(extra[0], Compose):
@@ -302,8 +306,7 @@ class LongitudinalDataset(_LongitudinalMixin, CacheDataset):
         check_files: check at construction that every referenced file exists.
         cache_rate: fraction of items to cache (0 disables caching).
         num_workers: cache-filling threads.
-        nan_policy, nan_value, load_ground_truth, text_templates, age_center, age_scale,
-            hours_scale, dtype: see :class:`LoadLongitudinald`.
+        nan_policy, nan_value, load_ground_truth, text_templates, covariates, dtype: see :class:`LoadLongitudinald`.
         kwargs: further ``CacheDataset`` arguments (e.g. ``runtime_cache``, ``progress``).
 
     Raises:
@@ -325,9 +328,7 @@ class LongitudinalDataset(_LongitudinalMixin, CacheDataset):
         nan_value: float = 0.0,
         load_ground_truth: bool = True,
         text_templates: Any = None,
-        age_center: float = 70.0,
-        age_scale: float = 10.0,
-        hours_scale: float = 24.0,
+        covariates: Any = None,
         dtype: torch.dtype = torch.float32,
         **kwargs,
     ) -> None:
@@ -343,9 +344,7 @@ class LongitudinalDataset(_LongitudinalMixin, CacheDataset):
                 nan_value=nan_value,
                 load_ground_truth=load_ground_truth,
                 text_templates=text_templates,
-                age_center=age_center,
-                age_scale=age_scale,
-                hours_scale=hours_scale,
+                covariates=covariates,
                 dtype=dtype,
             ),
         )
@@ -389,9 +388,7 @@ class PersistentLongitudinalDataset(_LongitudinalMixin, PersistentDataset):
         nan_value: float = 0.0,
         load_ground_truth: bool = True,
         text_templates: Any = None,
-        age_center: float = 70.0,
-        age_scale: float = 10.0,
-        hours_scale: float = 24.0,
+        covariates: Any = None,
         dtype: torch.dtype = torch.float32,
         **kwargs,
     ) -> None:
@@ -407,9 +404,7 @@ class PersistentLongitudinalDataset(_LongitudinalMixin, PersistentDataset):
                 nan_value=nan_value,
                 load_ground_truth=load_ground_truth,
                 text_templates=text_templates,
-                age_center=age_center,
-                age_scale=age_scale,
-                hours_scale=hours_scale,
+                covariates=covariates,
                 dtype=dtype,
             ),
         )

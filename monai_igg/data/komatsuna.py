@@ -31,6 +31,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
+from .datalist import check_real
 from .io import DataLoadError
 
 __all__ = [
@@ -240,10 +241,16 @@ def komatsuna_pairs(
         (``subject`` = series id ``"AA_BB"``), ordered by series then time.
 
     Raises:
-        ValueError: unknown ``pairing``.
+        ValueError: unknown ``pairing``, or an hour count that is not a finite number > 0 (checked before the
+            folder is read).
     """
     if pairing not in ("first", "consecutive", "all"):
         raise ValueError(f"`pairing` must be 'first', 'consecutive' or 'all', got {pairing!r}.")
+    if time_fn is None:  # a time_fn replaces the linear rule, and with it these two
+        check_real(hours_per_day, "hours_per_day", 0.0, strict=True)
+        check_real(hours_per_step, "hours_per_step", 0.0, strict=True)
+    if max_interval_hours is not None:
+        check_real(max_interval_hours, "max_interval_hours", 0.0, strict=True)
     entries = []
     for key, frames in sorted(scan_komatsuna(root, hours_per_day, hours_per_step, time_fn).items()):
         n = len(frames)

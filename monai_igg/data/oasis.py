@@ -32,6 +32,8 @@ baseline's age and diagnosis, ``target_diagnosis`` of the follow-up, ``interval_
 from __future__ import annotations
 
 import csv
+import io
+import math
 import os
 import re
 from pathlib import Path
@@ -39,6 +41,8 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Union
 
 from .datalist import (
     DEFAULT_DIAGNOSES,
+    check_int,
+    check_split_fractions,
     normalise_diagnosis,
     normalise_sex,
     split_subjects,
@@ -69,15 +73,101 @@ def _norm(name: str) -> str:
     return re.sub(r"[\s_\-/]+", "", name.strip().lower())
 
 
-def _resolve_columns(header: Sequence[str], aliases: Mapping[str, Sequence[str]]) -> Dict[str, str]:
-    lookup = {_norm(h): h for h in header}
+def _resolve_columns(
+    header: Sequence[str],
+    aliases: Mapping[str, Sequence[str]],
+    preferred: Mapping[str, Sequence[str]],
+    where: str,
+) -> Dict[str, str]:
+    """Map each role to its header column; two columns that could fill one role are an error.
+
+    A caller's own spellings (``preferred``) win over the defaults, so an ambiguous table can be read by
+    naming the intended column.
+    """
     found = {}
     for role, names in aliases.items():
-        for n in names:
-            if _norm(n) in lookup:
-                found[role] = lookup[_norm(n)]
+        for candidates in (preferred.get(role, ()), names):
+            wanted = {_norm(n) for n in candidates}
+            hits = [(i, h) for i, h in enumerate(header) if h and _norm(h) in wanted]
+            if len(hits) > 1:
+                cols = ", ".join(f"{h!r} (column {i + 1})" for i, h in hits)
+                raise ValueError(
+                    f"{where}: columns {cols} all name the {role!r} column; drop or rename all but one, or pass "
+                    f"`column_aliases` naming the one to use."
+                )
+            if hits:
+                found[role] = hits[0][1]
                 break
     return found
+
+
+def _decode(data: bytes, csv_path: Path, encoding: str) -> str:
+    try:
+        return data.decode(encoding)
+    except UnicodeDecodeError as e:
+        line = data.count(b"\n", 0, e.start) + 1
+        col = e.start - (data.rfind(b"\n", 0, e.start) + 1) + 1
+        raise ValueError(
+            f"'{csv_path}' line {line}, byte {col} of the line: byte 0x{data[e.start]:02x} is not valid {encoding} "
+            f"({e.reason}); save the table as UTF-8, or pass its encoding (e.g. encoding='latin-1', CLI "
+            f"--encoding latin-1)."
+        ) from None
+    except LookupError:
+        raise ValueError(f"unknown text encoding {encoding!r} for '{csv_path}'.") from None
+
+
+def _read_table(csv_path: Path, encoding: str) -> tuple:
+    """Header and ``(line, fields)`` records of a comma / tab / semicolon separated table."""
+    text = _decode(csv_path.read_bytes(), csv_path, encoding)
+    first = next((ln for ln in text.splitlines() if ln.strip()), "")
+    if not first:
+        raise ValueError(f"'{csv_path}' is empty: expected a header row and one row per session.")
+    try:
+        # sniff the header only: data values (dates, decimal commas) mislead the sniffer
+        dialect: Any = csv.Sniffer().sniff(first, delimiters=",\t;")
+    except csv.Error:
+        dialect = csv.excel  # a single column has no delimiter to find: read it as comma separated
+    reader = csv.reader(io.StringIO(text, newline=""), dialect=dialect)
+    records = []
+    start = 1
+    try:
+        for fields in reader:
+            records.append((start, fields))
+            start = reader.line_num + 1
+    except csv.Error as e:
+        raise ValueError(f"'{csv_path}' line {reader.line_num}: malformed CSV ({e}).") from None
+    records = [(ln, f) for ln, f in records if any(x.strip() for x in f)]  # blank lines carry nothing
+    if not records:
+        raise ValueError(f"'{csv_path}' has no header row: every line is blank.")
+    (_, header), rows = records[0], records[1:]
+    header = [h.strip() for h in header]
+    seen: Dict[str, int] = {}
+    for i, h in enumerate(header):
+        if h and h in seen:
+            raise ValueError(
+                f"'{csv_path}' line {records[0][0]}: column name {h!r} appears twice (columns {seen[h] + 1} and "
+                f"{i + 1}); a reader would silently keep one of them."
+            )
+        seen[h] = i
+    for line, fields in rows:
+        if len(fields) != len(header):
+            raise ValueError(
+                f"'{csv_path}' line {line}: {len(fields)} fields, but the header has {len(header)} columns "
+                f"({header}); check the delimiters and quoting of this row."
+            )
+    return header, rows
+
+
+def _finite(value: str, where: str, column: str, minimum: Optional[float] = None) -> float:
+    try:
+        x = float(value)
+    except ValueError:
+        x = None
+    if x is None or not math.isfinite(x):
+        raise ValueError(f"{where}, column {column!r}: must be a finite number, got {value!r}.")
+    if minimum is not None and x < minimum:
+        raise ValueError(f"{where}, column {column!r}: must be >= {minimum:g}, got {value!r}.")
+    return x
 
 
 def read_sessions_csv(
@@ -86,39 +176,45 @@ def read_sessions_csv(
     sex_map: Optional[Mapping[str, str]] = None,
     diagnosis_labels: Sequence[str] = DEFAULT_DIAGNOSES,
     diagnosis_aliases: Optional[Mapping[str, str]] = None,
+    encoding: str = "utf-8-sig",
 ) -> List[Dict[str, Any]]:
     """Read a sessions table into normalised rows.
 
     Args:
-        csv_path: the CSV file (comma or tab separated, header row first).
-        column_aliases: extra accepted column names per role, merged with :data:`OASIS_COLUMN_ALIASES`.
+        csv_path: the CSV file (comma, tab or semicolon separated, header row first; a single column is
+            read as comma separated).
+        column_aliases: extra accepted column names per role, merged with :data:`OASIS_COLUMN_ALIASES`;
+            they take precedence, so they also pick one of two columns that both match a role.
         sex_map: optional ``value -> "M" / "F"`` for coded sex columns (e.g. ``{"1": "M", "2": "F"}``).
         diagnosis_labels: the diagnosis vocabulary.
         diagnosis_aliases: extra ``spelling -> label`` mappings.
+        encoding: text encoding of the file (default UTF-8, with or without a byte-order mark).
 
     Returns:
         rows with keys ``subject, session, days, age, sex, diagnosis, image, line`` (``line`` = CSV line).
 
     Raises:
         FileNotFoundError: no such CSV.
-        ValueError: required columns missing (all listed, with accepted spellings), or a bad value
-            (the message names the line and column).
+        ValueError: the file is not text in ``encoding``, is empty or malformed, repeats a column name,
+            has two columns for one role, lacks required columns (all listed, with accepted spellings), a
+            row has the wrong number of fields, repeats a (subject, session), or holds a bad value (empty,
+            not a finite number, an age < 0, unknown sex or diagnosis). The message names the file, the
+            line and the column.
     """
     csv_path = Path(csv_path)
     if not csv_path.is_file():
         raise FileNotFoundError(f"sessions table '{csv_path}' does not exist.")
     aliases = {k: tuple(v) for k, v in OASIS_COLUMN_ALIASES.items()}
-    for k, v in (column_aliases or {}).items():
-        aliases[k] = tuple(v) + aliases.get(k, ())
-    text = csv_path.read_text(encoding="utf-8-sig")
-    dialect = csv.Sniffer().sniff(text.splitlines()[0] if text else ",", delimiters=",\t;")
-    reader = csv.DictReader(text.splitlines(), dialect=dialect)
-    header = reader.fieldnames or []
-    cols = _resolve_columns(header, aliases)
-    rows_raw = list(reader)
+    preferred = {k: tuple(v) for k, v in (column_aliases or {}).items()}
+    for k, v in preferred.items():
+        aliases[k] = v + aliases.get(k, ())
+    header, records = _read_table(csv_path, encoding)
+    cols = _resolve_columns(header, aliases, preferred, f"'{csv_path}' line 1")
+    index = {h: i for i, h in enumerate(header)}
     derived = []
-    if "days" not in cols and "session" in cols and rows_raw:
-        if all(_LABEL_DAYS.search(r[cols["session"]].strip()) for r in rows_raw):
+    if "days" not in cols and "session" in cols and records:
+        j = index[cols["session"]]
+        if all(_LABEL_DAYS.search(f[j].strip()) for _, f in records):
             derived.append("days")
     if "age" not in cols and "age_at_entry" in cols:
         derived.append("age")
@@ -132,42 +228,48 @@ def read_sessions_csv(
     dx_aliases.update(diagnosis_aliases or {})
     dx_aliases = {k: v for k, v in dx_aliases.items() if v in diagnosis_labels}
     rows = []
-    for i, r in enumerate(rows_raw):
-        line = i + 2  # header is line 1
+    first_line: Dict[tuple, int] = {}
+    for line, fields in records:
+        where = f"'{csv_path}' line {line}"
 
-        def get(role, _r=r, _line=line):
-            value = (_r.get(cols[role]) or "").strip()
+        def get(role, _f=fields, _where=where):
+            value = _f[index[cols[role]]].strip()
             if value == "":
-                raise ValueError(f"'{csv_path}' line {_line}: empty value in column {cols[role]!r} ({role}).")
+                raise ValueError(f"{_where}, column {cols[role]!r}: empty value ({role}).")
             return value
 
-        where = f"'{csv_path}' line {line}"
-        session = get("session")
+        subject, session = get("subject"), get("session")
+        if (subject, session) in first_line:
+            raise ValueError(
+                f"{where}, column {cols['session']!r}: session {session!r} of subject {subject!r} already appears "
+                f"on line {first_line[(subject, session)]}; each session must have one row."
+            )
+        first_line[(subject, session)] = line
         if "days" in cols:
-            try:
-                days = float(get("days"))
-            except ValueError:
-                raise ValueError(
-                    f"{where}: column {cols['days']!r} must be a number, got {r[cols['days']]!r}."
-                ) from None
+            days = _finite(get("days"), where, cols["days"])
         else:
             days = float(_LABEL_DAYS.search(session).group(1))
-        try:
-            age = float(get("age")) if "age" in cols else float(get("age_at_entry")) + days / DAYS_PER_YEAR
-        except ValueError:
-            col = cols.get("age", cols.get("age_at_entry"))
-            raise ValueError(f"{where}: column {col!r} must be a number, got {r[col]!r}.") from None
+        if "age" in cols:
+            age = _finite(get("age"), where, cols["age"], minimum=0.0)
+        else:
+            age = _finite(get("age_at_entry"), where, cols["age_at_entry"], minimum=0.0) + days / DAYS_PER_YEAR
+            if age < 0:
+                raise ValueError(
+                    f"{where}, column {cols['age_at_entry']!r}: the age at the visit ({age:g}) is negative."
+                )
         sex_raw = get("sex")
         if sex_map and sex_raw in sex_map:
             sex_raw = sex_map[sex_raw]
         rows.append(
             {
-                "subject": get("subject"),
+                "subject": subject,
                 "session": session,
                 "days": days,
                 "age": age,
-                "sex": normalise_sex(sex_raw, where),
-                "diagnosis": normalise_diagnosis(get("diagnosis"), diagnosis_labels, dx_aliases, where),
+                "sex": normalise_sex(sex_raw, f"{where}, column {cols['sex']!r}"),
+                "diagnosis": normalise_diagnosis(
+                    get("diagnosis"), diagnosis_labels, dx_aliases, f"{where}, column {cols['diagnosis']!r}"
+                ),
                 "image": get("image"),
                 "line": line,
             }
@@ -225,6 +327,7 @@ def oasis_datalist(
     sex_map: Optional[Mapping[str, str]] = None,
     diagnosis_labels: Sequence[str] = DEFAULT_DIAGNOSES,
     diagnosis_aliases: Optional[Mapping[str, str]] = None,
+    encoding: str = "utf-8-sig",
 ) -> Dict[str, List[Dict[str, Any]]]:
     """Convert a sessions table into a longitudinal datalist JSON (subject-level split).
 
@@ -235,17 +338,22 @@ def oasis_datalist(
         fractions: (training, validation, test) subject fractions for :func:`split_subjects`.
         seed: split seed.
         check_files: require every referenced image to exist.
-        column_aliases, sex_map, diagnosis_labels, diagnosis_aliases: see :func:`read_sessions_csv`.
+        column_aliases, sex_map, diagnosis_labels, diagnosis_aliases, encoding: see :func:`read_sessions_csv`.
 
     Returns:
         the splits ``{"training": [...], "validation": [...], "test": [...]}`` as written.
 
     Raises:
-        ValueError: missing columns / bad values (see :func:`read_sessions_csv`), or no subject with a
-            follow-up.
+        ValueError: bad ``fractions``, ``seed`` or ``diagnosis_labels`` (checked before the table is read),
+            a bad table (see :func:`read_sessions_csv`), or no subject with a follow-up.
         FileNotFoundError: with ``check_files``, an image is missing (the message names it and the CSV line).
     """
-    rows = read_sessions_csv(csv_path, column_aliases, sex_map, diagnosis_labels, diagnosis_aliases)
+    fractions = check_split_fractions(fractions)
+    check_int(seed, "seed", 0)
+    labels = tuple(diagnosis_labels)
+    if not labels or len(set(labels)) != len(labels) or not all(isinstance(d, str) and d.strip() for d in labels):
+        raise ValueError(f"`diagnosis_labels` must be distinct non-empty strings, got {diagnosis_labels!r}.")
+    rows = read_sessions_csv(csv_path, column_aliases, sex_map, labels, diagnosis_aliases, encoding)
     root = Path(root)
     for r in rows:
         p = Path(r["image"])

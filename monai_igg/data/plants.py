@@ -14,8 +14,13 @@ DD``; see :mod:`monai_igg.data.komatsuna`).
 
 Ground truth, ``ground_truth.json``: per plant the leaf parameters and colours, per frame the time,
 the visible area of every leaf (pixels in the label map) and its unoccluded area (pixels of the leaf's
-own silhouette). A datalist (``datalist.json``, task ``"plant"``) pairs each plant's first frame with
-every later frame.
+own silhouette), and the size of every file (``file_sizes``). A datalist (``datalist.json``, task
+``"plant"``) pairs each plant's first frame with every later frame.
+
+A folder is reused only when its ground truth has the same parameter hash and every file of its
+manifest is intact; otherwise the set is drawn into a fresh folder beside ``out_dir`` and renamed onto
+it when complete (see :func:`monai_igg.data.datalist.staged_folder`), so a failed run never leaves a
+mixed set behind.
 """
 
 from __future__ import annotations
@@ -25,12 +30,24 @@ import hashlib
 import json
 import math
 import os
+import re
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from .datalist import split_subjects, write_datalist
+from .datalist import (
+    check_int,
+    check_real,
+    check_replaceable_folder,
+    check_split_fractions,
+    file_sizes,
+    manifest_matches,
+    split_subjects,
+    staged_folder,
+    write_datalist,
+    write_text_atomic,
+)
 from .komatsuna import encode_label_png, komatsuna_name
 
 __all__ = ["leaf_colours", "render_rosette", "simulate_plant_growth"]
@@ -157,19 +174,33 @@ def simulate_plant_growth(
         the ground-truth dict (also in ``ground_truth.json``), with ``"datalist"`` = its path.
 
     Raises:
-        ValueError: invalid arguments, or a leaf hidden in some frame (raise ``min_length``).
+        ValueError: an invalid argument (checked before any work; the message names it), ``out_dir`` holds
+            files the generator did not write, or a leaf hidden in some frame (raise ``min_length``); then
+            ``out_dir`` is left as it was.
     """
-    if size < 16:
-        raise ValueError(f"`size` must be >= 16, got {size}.")
-    if num_plants < 1 or num_days < 1 or steps_per_day < 1:
-        raise ValueError("`num_plants`, `num_days` and `steps_per_day` must be >= 1.")
+    # every argument is checked before any frame is drawn or written
+    check_int(num_plants, "num_plants", 1)
+    check_int(size, "size", 16)
+    check_int(num_days, "num_days", 1)
+    check_int(steps_per_day, "steps_per_day", 1)
+    check_real(hours_per_step, "hours_per_step", 0.0, strict=True)
     if steps_per_day * hours_per_step > 24.0 + 1e-9:
         raise ValueError(f"`steps_per_day * hours_per_step` must be <= 24 h, got {steps_per_day} * {hours_per_step}.")
-    lo, hi = int(num_leaves[0]), int(num_leaves[1])
+    try:
+        lo, hi = (check_int(n, f"num_leaves[{i}]", 1) for i, n in enumerate(num_leaves))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"`num_leaves` must be a range (lo, hi) of integers >= 1, got {num_leaves!r} ({e}).") from None
     if not 1 <= lo <= hi:
         raise ValueError(f"`num_leaves` must be a range (lo, hi) with 1 <= lo <= hi, got {num_leaves}.")
-    min_length = 0.06 * size if min_length is None else float(min_length)
-    max_length = 0.36 * size if max_length is None else float(max_length)
+    check_real(plastochron_hours, "plastochron_hours", 0.0)
+    check_real(growth_tau_hours, "growth_tau_hours", 0.0, strict=True)
+    min_length = 0.06 * size if min_length is None else check_real(min_length, "min_length", 0.0, strict=True)
+    max_length = 0.36 * size if max_length is None else check_real(max_length, "max_length", min_length)
+    check_int(min_visible_pixels, "min_visible_pixels", 0)
+    check_int(seed, "seed", 0)
+    check_split_fractions(fractions)
+    if not isinstance(overwrite, (bool, np.bool_)):
+        raise ValueError(f"`overwrite` must be True or False, got {overwrite!r}.")
     params = {
         "generator": "monai_igg.data.plants/1",
         "num_plants": num_plants,
@@ -188,17 +219,51 @@ def simulate_plant_growth(
     }
     phash = _params_hash(params)
     out = Path(out_dir)
-    gt_path = out / "ground_truth.json"
     dl_path = out / "datalist.json"
-    if not overwrite and gt_path.is_file() and dl_path.is_file():
-        try:
-            gt = json.loads(gt_path.read_text())
-            files = [out / f["file"] for p in gt["plants"] for f in p["frames"]]
-            if gt.get("params_hash") == phash and all(f.is_file() for f in files):
-                gt["datalist"] = str(dl_path)
-                return gt
-        except (json.JSONDecodeError, KeyError, TypeError):
-            pass  # incomplete or foreign content: regenerate
+    if not overwrite:
+        gt = _existing_set(out, phash)
+        if gt is not None:
+            return gt
+    check_replaceable_folder(out, _plants_owned)
+    with staged_folder(out, _plants_owned, reuse=lambda: _existing_set(out, phash) is not None) as stage:
+        gt = _write_plants(stage, params, phash)
+    gt["datalist"] = str(dl_path)
+    return gt
+
+
+def _existing_set(out: Path, phash: str) -> Optional[Dict[str, Any]]:
+    """The cached ground truth if it has the same parameter hash and every file of its manifest is intact."""
+    gt_path, dl_path = out / "ground_truth.json", out / "datalist.json"
+    if not (gt_path.is_file() and dl_path.is_file()):
+        return None
+    try:
+        gt = json.loads(gt_path.read_text(encoding="utf-8"))
+        referenced = [f["file"] for p in gt["plants"] for f in p["frames"]]
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError):
+        return None  # incomplete or foreign content: regenerate
+    if gt.get("params_hash") != phash or not manifest_matches(out, gt.get("file_sizes"), referenced):
+        return None
+    gt["datalist"] = str(dl_path)
+    return gt
+
+
+# top-level names of a plant set: anything else in the folder belongs to someone else and is not replaced
+_PLANTS_NAME = re.compile(r"^(multi_label|ground_truth\.json|datalist\.json)$")
+
+
+def _plants_owned(name: str) -> bool:
+    return _PLANTS_NAME.match(name) is not None
+
+
+def _write_plants(out: Path, params: Dict[str, Any], phash: str) -> Dict[str, Any]:
+    """Draw the plant set of the validated ``params`` into the (staging) folder ``out``."""
+    num_plants, size, num_days = params["num_plants"], params["size"], params["num_days"]
+    steps_per_day, hours_per_step = params["steps_per_day"], params["hours_per_step"]
+    lo, hi = params["num_leaves"]
+    plastochron_hours, growth_tau_hours = params["plastochron_hours"], params["growth_tau_hours"]
+    min_length, max_length = params["min_length"], params["max_length"]
+    min_visible_pixels, seed, fractions = params["min_visible_pixels"], params["seed"], params["fractions"]
+    gt_path, dl_path = out / "ground_truth.json", out / "datalist.json"
     rng = np.random.default_rng(seed)
     times = [(d, s, 24.0 * d + hours_per_step * s) for d in range(num_days) for s in range(steps_per_day)]
     plants = []
@@ -289,9 +354,9 @@ def simulate_plant_growth(
             "params_hash": phash,
         },
     )
-    gt = {"params": params, "params_hash": phash, "plants": plants}
-    gt_path.write_text(json.dumps(gt, indent=1) + "\n")
-    gt["datalist"] = str(dl_path)
+    # the manifest covers the frames and the datalist; the ground truth holding it is written last
+    gt = {"params": params, "params_hash": phash, "file_sizes": file_sizes(out), "plants": plants}
+    write_text_atomic(gt_path, json.dumps(gt, indent=1, allow_nan=False) + "\n")
     return gt
 
 

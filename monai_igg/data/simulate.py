@@ -32,8 +32,14 @@ phi_inv_1)``.
 ``ses-k.nii.gz``, ``ses-k_ventricles.nii.gz`` (the warped ventricle map), ``ses-k_v0.nii.gz``
 (``(D, *S)``), ``ses-k_velocity.nii.gz`` (geodesic ``(T+1, D, *S)``, optional), ``ses-k_detjac.nii.gz``
 (``det D phi_1`` at baseline coordinates: > 1 where tissue expands), and ``datalist.json`` with the
-metadata, the splits, the parameters and their hash. Velocities are in voxels of the written grid,
-channel d along array axis d.
+metadata, the splits, the parameters, their hash and the size of every file (``file_sizes``).
+Velocities are in voxels of the written grid, channel d along array axis d.
+
+**Caching.** A folder is reused only when its datalist has the same parameter hash and every file of
+its manifest is there with its size. Otherwise the cohort is generated into a fresh folder beside
+``out_dir`` (``.<name>.partial-*``) and renamed onto it only when complete, so an interrupted or failed
+run leaves the previous content untouched and a half-written cohort is never served. Concurrent
+callers (e.g. distributed ranks) each stage their own copy; the first complete one is kept.
 """
 
 from __future__ import annotations
@@ -42,13 +48,25 @@ import hashlib
 import json
 import math
 import os
+import re
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import torch
 
-from .datalist import DEFAULT_DIAGNOSES, split_subjects, write_datalist
+from .datalist import (
+    DEFAULT_DIAGNOSES,
+    check_int,
+    check_real,
+    check_replaceable_folder,
+    check_split_fractions,
+    file_sizes,
+    manifest_matches,
+    split_subjects,
+    staged_folder,
+    write_datalist,
+)
 from .io import save_field, save_image
 from .template import ASSETS_DIR, load_template
 
@@ -150,13 +168,42 @@ def _assets_fingerprint(spatial_dims: int) -> str:
     return hashlib.sha256(json.dumps(sel, sort_keys=True).encode()).hexdigest()[:16]
 
 
+MIN_SIZE = 8  # below this the template's ventricles and cortex vanish on the grid
+
+
 def _normalise_size(size, spatial_dims):
-    if isinstance(size, int) and not isinstance(size, bool):
-        return (size,) * spatial_dims
-    size = tuple(int(s) for s in size)
-    if len(size) != spatial_dims:
-        raise ValueError(f"`size` must be an int or {spatial_dims} ints, got {size!r}.")
-    return size
+    if isinstance(size, (int, np.integer)) and not isinstance(size, bool):
+        size = (size,) * spatial_dims
+    try:
+        size = tuple(size)
+    except TypeError:
+        raise ValueError(f"`size` must be an int or {spatial_dims} ints >= {MIN_SIZE}, got {size!r}.") from None
+    if len(size) != spatial_dims or not all(
+        isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= MIN_SIZE for n in size
+    ):
+        raise ValueError(f"`size` must be an int or {spatial_dims} ints >= {MIN_SIZE}, got {size!r}.")
+    return tuple(int(n) for n in size)
+
+
+def _check_range(value: Any, name: str, minimum: float, strict: bool) -> tuple:
+    """A ``(lo, hi)`` pair of finite numbers with ``minimum <= lo <= hi`` (``<`` when ``strict``)."""
+    try:
+        lo, hi = value
+    except (TypeError, ValueError):
+        raise ValueError(f"`{name}` must be a pair (lo, hi), got {value!r}.") from None
+    lo = check_real(lo, f"{name}[0]", minimum, strict=strict)
+    hi = check_real(hi, f"{name}[1]", minimum, strict=strict)
+    if lo > hi:
+        raise ValueError(f"`{name}` must be (lo, hi) with lo <= hi, got {tuple(value)}.")
+    return lo, hi
+
+
+# top-level names of a cohort folder: anything else in it belongs to someone else and is not replaced
+_COHORT_NAME = re.compile(r"^(datalist\.json|LICENSE_MNI\.txt|sub-\d{3,})$")
+
+
+def _cohort_owned(name: str) -> bool:
+    return _COHORT_NAME.match(name) is not None
 
 
 def _rician(x: torch.Tensor, std: float, gen: torch.Generator) -> torch.Tensor:
@@ -167,23 +214,45 @@ def _rician(x: torch.Tensor, std: float, gen: torch.Generator) -> torch.Tensor:
     return torch.sqrt((x + n1) ** 2 + n2**2)
 
 
+_COHORT_PATH_KEYS = (
+    "source",
+    "target",
+    "v0",
+    "velocity",
+    "detjac",
+    "source_ventricles",
+    "target_ventricles",
+    "progression",
+)
+
+
 def _existing_cohort(datalist: Path, phash: str) -> Optional[Dict[str, Any]]:
-    """The cached cohort's datalist if it is complete and made with the same parameters."""
+    """The cached cohort's datalist if it was made with the same parameters and its files are intact.
+
+    The hash alone is not enough: the datalist must also carry the manifest (``file_sizes``) written with
+    its files, and every file must still be there with its size, so that files of another run (a folder
+    written by a version without atomic installs, or edited by hand) are never served under this hash.
+    """
     if not datalist.is_file():
         return None
     try:
-        doc = json.loads(datalist.read_text())
-    except json.JSONDecodeError:
+        doc = json.loads(datalist.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return None
-    if doc.get("params_hash") != phash:
+    if not isinstance(doc, dict) or doc.get("params_hash") != phash:
         return None
-    root = datalist.parent
-    for split in ("training", "validation", "test"):
-        for e in doc.get(split, []):
-            for k in ("source", "target", "v0", "velocity", "detjac", "source_ventricles", "target_ventricles",
-                      "progression"):
-                if k in e and not (root / e[k]).is_file():
-                    return None
+    try:
+        referenced = [
+            e[k]
+            for split in ("training", "validation", "test")
+            for e in doc.get(split, [])
+            for k in _COHORT_PATH_KEYS
+            if k in e
+        ]
+    except (TypeError, KeyError):
+        return None
+    if not manifest_matches(datalist.parent, doc.get("file_sizes"), referenced):
+        return None
     return doc
 
 
@@ -254,29 +323,64 @@ def simulate_brain_cohort(
         path of ``datalist.json``.
 
     Raises:
-        ValueError: invalid arguments, or rates so large that a ground-truth deformation would fold.
+        ValueError: an invalid argument (checked before any work; the message names it), ``out_dir`` holds
+            files the simulator did not write, or rates so large that a ground-truth deformation would fold
+            (then ``out_dir`` is left as it was).
     """
     g = _geodesic()
-    if spatial_dims not in (2, 3):
+    # every argument is checked before anything is computed or written: a bad split fraction or noise
+    # level must not surface only after minutes of simulation
+    if isinstance(spatial_dims, bool) or spatial_dims not in (2, 3):
         raise ValueError(f"`spatial_dims` must be 2 or 3, got {spatial_dims!r}.")
     size = _normalise_size(size, spatial_dims)
-    if num_subjects < 1:
-        raise ValueError(f"`num_subjects` must be >= 1, got {num_subjects}.")
-    f_lo, f_hi = int(num_followups[0]), int(num_followups[1])
-    if not 1 <= f_lo <= f_hi:
+    check_int(num_subjects, "num_subjects", 1)
+    check_int(seed, "seed", 0)
+    try:
+        f_lo, f_hi = (check_int(n, f"num_followups[{i}]", 1) for i, n in enumerate(num_followups))
+    except (TypeError, ValueError) as e:
+        raise ValueError(
+            f"`num_followups` must be (lo, hi) with 1 <= lo <= hi integers, got {num_followups!r} ({e})."
+        ) from None
+    if f_lo > f_hi:
         raise ValueError(f"`num_followups` must be (lo, hi) with 1 <= lo <= hi, got {tuple(num_followups)}.")
-    if not 0 < interval_range[0] <= interval_range[1]:
-        raise ValueError(f"`interval_range` must be (lo, hi) with 0 < lo <= hi, got {tuple(interval_range)}.")
+    i_lo, i_hi = _check_range(interval_range, "interval_range", 0.0, strict=True)
+    _check_range(age_range, "age_range", 0.0, strict=False)
     labels = tuple(diagnosis_labels)
+    if not labels or len(set(labels)) != len(labels) or not all(isinstance(d, str) and d for d in labels):
+        raise ValueError(f"`diagnosis_labels` must be distinct non-empty strings, got {diagnosis_labels!r}.")
     vent_rate = dict(DEFAULT_VENTRICLE_RATE_MM if ventricle_rate_mm is None else ventricle_rate_mm)
     cort_rate = dict(DEFAULT_CORTEX_RATE_MM if cortex_rate_mm is None else cortex_rate_mm)
     for name, table in (("ventricle_rate_mm", vent_rate), ("cortex_rate_mm", cort_rate)):
         missing = [d for d in labels if d not in table]
         if missing:
             raise ValueError(f"`{name}` has no rate for diagnosis labels {missing}; labels are {list(labels)}.")
-    probs = None if diagnosis_probs is None else [float(p) for p in diagnosis_probs]
-    if probs is not None and (len(probs) != len(labels) or not math.isclose(sum(probs), 1.0, abs_tol=1e-6)):
-        raise ValueError(f"`diagnosis_probs` must have {len(labels)} entries summing to 1, got {diagnosis_probs}.")
+        for d in labels:
+            check_real(table[d], f"{name}[{d!r}]", 0.0)
+    probs = None
+    if diagnosis_probs is not None:
+        probs = [check_real(q, f"diagnosis_probs[{i}]", 0.0, 1.0) for i, q in enumerate(diagnosis_probs)]
+        if len(probs) != len(labels) or not math.isclose(sum(probs), 1.0, abs_tol=1e-6):
+            raise ValueError(f"`diagnosis_probs` must have {len(labels)} entries summing to 1, got {diagnosis_probs}.")
+    check_real(random_rate_mm, "random_rate_mm", 0.0)
+    check_real(age_effect, "age_effect")
+    check_real(subject_displacement_mm, "subject_displacement_mm", 0.0, strict=True)
+    check_real(subject_smoothness, "subject_smoothness", 0.0, strict=True)
+    check_real(gain_std, "gain_std", 0.0)
+    check_real(noise_std, "noise_std", 0.0)
+    check_real(momentum_sigma, "momentum_sigma", 0.0)
+    for name, value in (("alpha", alpha), ("gamma", gamma), ("power", power)):
+        check_real(value, name, 0.0, strict=True)
+    check_int(num_steps, "num_steps", 1)
+    if method not in g.SHOOTING_METHODS:
+        raise ValueError(f"`method` must be one of {g.SHOOTING_METHODS}, got {method!r}.")
+    check_split_fractions(fractions)
+    for name, flag in (
+        ("random_in_brain", random_in_brain),
+        ("save_velocities", save_velocities),
+        ("overwrite", overwrite),
+    ):
+        if not isinstance(flag, (bool, np.bool_)):
+            raise ValueError(f"`{name}` must be True or False, got {flag!r}.")
 
     params = {
         "generator": GENERATOR_VERSION,
@@ -311,7 +415,24 @@ def simulate_brain_cohort(
     datalist = out / "datalist.json"
     if not overwrite and _existing_cohort(datalist, phash) is not None:
         return datalist
+    check_replaceable_folder(out, _cohort_owned)
+    with staged_folder(out, _cohort_owned, reuse=lambda: _existing_cohort(datalist, phash) is not None) as stage:
+        _write_cohort(stage, params, phash, g, size, labels, probs, vent_rate, cort_rate, (f_lo, f_hi), (i_lo, i_hi))
+    return datalist
 
+
+def _write_cohort(out: Path, params, phash, g, size, labels, probs, vent_rate, cort_rate, followups, interval_range):
+    """Simulate the cohort of the validated ``params`` into the (staging) folder ``out``."""
+    spatial_dims, num_subjects, seed = params["spatial_dims"], params["num_subjects"], params["seed"]
+    age_range, fractions = params["age_range"], params["fractions"]
+    random_rate_mm, random_in_brain = params["random_rate_mm"], params["random_in_brain"]
+    age_effect, subject_displacement_mm = params["age_effect"], params["subject_displacement_mm"]
+    subject_smoothness, gain_std, noise_std = params["subject_smoothness"], params["gain_std"], params["noise_std"]
+    momentum_sigma, num_steps, method = params["momentum_sigma"], params["num_steps"], params["method"]
+    alpha, gamma, power = (params["metric"][k] for k in ("alpha", "gamma", "power"))
+    save_velocities = params["save_velocities"]
+    f_lo, f_hi = followups
+    datalist = out / "datalist.json"
     metric = g.FluidMetric(alpha=alpha, gamma=gamma, power=power)
     dtype = torch.float64  # simulate in double precision, write float32
     tpl = load_template(spatial_dims, size, keys=("image", "mask", "ventricles", "gm"), dtype=dtype)
@@ -369,7 +490,9 @@ def simulate_brain_cohort(
         src_path = save_image(_rician(src_clean, noise_std, gen)[0], folder / "ses-0.nii.gz", affine)
         # the three unit directions, so that the true future is known for any interval / diagnosis / age
         prog_path = save_field(
-            torch.cat([dirs["ventricles"], dirs["cortex"], rand_dir]), folder / "ses-0_progression.nii.gz", affine,
+            torch.cat([dirs["ventricles"], dirs["cortex"], rand_dir]),
+            folder / "ses-0_progression.nii.gz",
+            affine,
             geodesic=True,
         )
         src_vent_path = save_image(anat["ventricles"][0], folder / "ses-0_ventricles.nii.gz", affine)
@@ -416,6 +539,8 @@ def simulate_brain_cohort(
             entries.append(entry)
 
     splits = split_subjects(entries, fractions=fractions, seed=seed, stratify_key="diagnosis")
+    (out / "LICENSE_MNI.txt").write_text((ASSETS_DIR / "LICENSE_MNI.txt").read_text())
+    sizes = file_sizes(out)  # written last with the datalist: see _existing_cohort
     write_datalist(
         datalist,
         splits["training"],
@@ -434,10 +559,9 @@ def simulate_brain_cohort(
             "ventricle_volume_unit": "mm^2" if spatial_dims == 2 else "mm^3",
             "params": params,
             "params_hash": phash,
+            "file_sizes": sizes,
         },
     )
-    (out / "LICENSE_MNI.txt").write_text((ASSETS_DIR / "LICENSE_MNI.txt").read_text())
-    return datalist
 
 
 def _random_speed(random_rate_mm: float, voxel_mm: float) -> float:

@@ -44,6 +44,8 @@ from monai.inferers import Inferer
 from monai.utils import CommonKeys as Keys
 from torch import nn
 
+from monai_igg.networks.covariates import covariate_keys
+
 __all__ = [
     "get_rank",
     "get_world_size",
@@ -309,12 +311,16 @@ def split_dataset(
 # stage 1
 # --------------------------------------------------------------------------------------------------
 def last_checkpoint(directory: PathLike | None) -> str | None:
-    """Newest ``*epoch=N.pt`` in ``directory`` (None when there is none or ``directory`` is None)."""
-    from monai_igg.engines.stage1 import latest_checkpoint
+    """Newest readable checkpoint in ``directory`` (``*epoch=N.pt`` by N, or a newer ``*final*.pt``).
 
-    if directory is None:
-        return None
-    found = latest_checkpoint(directory)
+    Newer unreadable files (e.g. truncated by a killed run) are skipped with a warning naming them.
+
+    Returns:
+        its path, or None when there is none or ``directory`` is None.
+    """
+    from monai_igg.engines.checkpoint import find_latest_checkpoint
+
+    found = find_latest_checkpoint(directory)
     return None if found is None else str(found)
 
 
@@ -404,12 +410,11 @@ def _core(network: nn.Module) -> nn.Module:
 
 
 def _rank_zero_save(obj: Any, path: PathLike) -> str:
+    from monai_igg.engines.checkpoint import atomic_torch_save
+
     path = Path(path)
     if get_rank() == 0:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(obj, tmp)
-        os.replace(tmp, path)  # never leave a half-written weights file
+        atomic_torch_save(obj, path)  # never leave a half-written weights file
     if is_distributed():
         torch.distributed.barrier()
     return str(path)
@@ -556,7 +561,7 @@ def diffusion_trainer(
 # --------------------------------------------------------------------------------------------------
 # inference
 # --------------------------------------------------------------------------------------------------
-_COVARIATE_KEYS = {"brain": ("interval_years", "age", "sex", "diagnosis"), "plant": ("interval_hours",)}
+_COVARIATE_KEYS = {task: covariate_keys(task) for task in ("brain", "plant")}  # owner: networks.covariates
 
 
 def _item_name(entry: Mapping[str, Any], index: int) -> str:
@@ -609,7 +614,8 @@ def inference_items(
 
     Raises:
         FileNotFoundError: a missing template file.
-        ValueError: no input at all, or an item without ``source``.
+        ValueError: no input at all (zero templates; the message names the datalist and list), or an item
+            without ``source``.
     """
     from monai_igg.data.datalist import load_longitudinal_datalist
     from monai_igg.data.dataset import build_text
@@ -651,7 +657,9 @@ def inference_items(
         e.setdefault("name", _item_name(e, i))
         out.append(e)
     if not out:
-        raise ValueError(f"no inference inputs found (datalist {datalist}, list {data_list_key!r}).")
+        origin = "the given items" if items is not None else f"datalist '{datalist}', list {data_list_key!r}"
+        cut = f" after max_items={max_items}" if max_items is not None else ""
+        raise ValueError(f"no inference inputs found: zero templates in {origin}{cut}.")
     return out
 
 
@@ -1038,25 +1046,17 @@ class IGGSampleWriter:
 # --------------------------------------------------------------------------------------------------
 # evaluation
 # --------------------------------------------------------------------------------------------------
-def _ranks(x: np.ndarray) -> np.ndarray:
-    order = np.argsort(x, kind="mergesort")
-    ranks = np.empty(len(x), dtype=np.float64)
-    ranks[order] = np.arange(1, len(x) + 1, dtype=np.float64)
-    for v in np.unique(x):
-        m = x == v
-        if m.sum() > 1:
-            ranks[m] = ranks[m].mean()  # ties share their mean rank
-    return ranks
-
-
 def spearman(x: Sequence[float], y: Sequence[float]) -> float:
-    """Spearman rank correlation (average ranks for ties); NaN when either side is constant."""
+    """Spearman rank correlation (:func:`scipy.stats.spearmanr`, average ranks for ties); NaN when either
+    side is constant (a model that ignores its dose gives NaN per cell set, not an error)."""
+    from scipy.stats import spearmanr
+
     a, b = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 1:
         raise ValueError(f"x and y must be 1-d of equal length, got {a.shape} and {b.shape}.")
-    ra, rb = _ranks(a) - (len(a) + 1) / 2, _ranks(b) - (len(b) + 1) / 2
-    den = math.sqrt(float((ra**2).sum() * (rb**2).sum()))
-    return float((ra * rb).sum() / den) if den > 0 else float("nan")
+    if len(a) < 2 or np.ptp(a) == 0 or np.ptp(b) == 0:
+        return float("nan")
+    return float(spearmanr(a, b).statistic)
 
 
 def region_expansion(detjac: torch.Tensor, region: torch.Tensor) -> torch.Tensor:

@@ -17,16 +17,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
+from monai.utils import convert_to_tensor
 from tqdm.auto import tqdm
 
 from monai_igg.geodesic import integrate, jacobian_determinant, warp
 from monai_igg.networks.ema import ExponentialMovingAverage
-from monai_igg.networks.guidance import (
-    build_scheduler,
-    check_guidance_scales,
-    guided_noise,
-    set_inference_timesteps,
-)
+from monai_igg.networks.guidance import check_guidance_scales, guided_noise
+from monai_igg.networks.schedulers import build_scheduler, set_inference_timesteps
 from monai_igg.networks.text import TextEmbedding, TextEncoder
 
 __all__ = ["IGGSampler", "IGGSample", "ConfidenceBand", "RunningMoments"]
@@ -232,7 +229,7 @@ class IGGSampler:
     def _templates(self, template: torch.Tensor) -> torch.Tensor:
         if not isinstance(template, torch.Tensor):
             raise ValueError(f"template must be a tensor, got {type(template).__name__}.")
-        t = template.as_tensor() if hasattr(template, "as_tensor") else template
+        t = convert_to_tensor(template, track_meta=False)  # a MetaTensor's metadata is not needed here
         m = self.diffusion
         if t.ndim == m.spatial_dims + 1:
             t = t[None]

@@ -30,7 +30,6 @@ import logging
 import math
 import operator
 import os
-import re
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Optional, Sequence, Union
 
@@ -39,7 +38,6 @@ from ignite.engine import Engine, Events
 from monai.engines import SupervisedEvaluator, SupervisedTrainer
 from monai.handlers import (
     CheckpointLoader,
-    CheckpointSaver,
     IgniteMetricHandler,
     LrScheduleHandler,
     StatsHandler,
@@ -49,6 +47,7 @@ from monai.handlers import (
 from monai.metrics import SSIMMetric
 from monai.utils import convert_to_tensor
 
+from monai_igg.engines.checkpoint import AtomicCheckpointSaver, find_latest_checkpoint, load_checkpoint_file
 from monai_igg.losses.stage1 import STAGES, Stage1Loss
 from monai_igg.metrics.geodesic_error import GeodesicErrorMetric
 from monai_igg.metrics.topology import TopologyMetric
@@ -458,16 +457,13 @@ def build_stage1_evaluator(
     )
 
 
-_CKPT_RE = re.compile(r"epoch=(\d+)\.pt$")
-
-
 def latest_checkpoint(checkpoint_dir: Union[str, os.PathLike]) -> Optional[Path]:
-    """Newest interval checkpoint (``*epoch=N.pt`` with the largest N) in a folder, or None."""
-    folder = Path(checkpoint_dir)
-    if not folder.is_dir():
-        return None
-    found = [(int(m.group(1)), p) for p in folder.glob("*.pt") if (m := _CKPT_RE.search(p.name))]
-    return max(found)[1] if found else None
+    """Newest checkpoint in a folder that loads (``*epoch=N.pt`` by N, or a newer ``*final*.pt``), or None.
+
+    An unreadable (truncated, corrupt) newer file is skipped with a warning naming it; see
+    :func:`monai_igg.engines.checkpoint.find_latest_checkpoint`.
+    """
+    return find_latest_checkpoint(checkpoint_dir)
 
 
 def _scalar_terms(output: Any) -> dict:
@@ -541,7 +537,8 @@ def build_stage1_trainer(
         checkpoint_dir: folder for ``CheckpointSaver`` (network, optimizer, trainer state incl. epoch
             and stage, model config) every ``checkpoint_interval`` epochs, keeping ``n_saved``
             (None: all); a final checkpoint is written too.
-        resume: load the newest ``*epoch=N.pt`` in ``checkpoint_dir`` at start (``CheckpointLoader``).
+        resume: load the newest readable checkpoint in ``checkpoint_dir`` at start (``CheckpointLoader``);
+            newer unreadable files are skipped with a warning (see :func:`latest_checkpoint`).
         tensorboard_dir: if given, ``TensorBoardStatsHandler`` writes the loss terms there.
         progress: ignite ``ProgressBar`` with the loss terms and ETA.
         log_every: ``StatsHandler`` logs every N iterations (0: epoch summaries only).
@@ -618,7 +615,11 @@ def build_stage1_trainer(
                 log_dir=str(tensorboard_dir), iteration_log=False, output_transform=lambda x: None,
                 global_epoch_transform=lambda _: trainer.state.epoch,
             ).attach(evaluator)
-    resume_from = latest_checkpoint(checkpoint_dir) if (checkpoint_dir is not None and resume) else None
+    resume_from = (
+        find_latest_checkpoint(checkpoint_dir, required_keys=("config", "network", "optimizer", "trainer"))
+        if (checkpoint_dir is not None and resume)
+        else None
+    )
     load_dict: dict = {}
     if resume_from is not None:
         # "config" first: a checkpoint of another architecture fails with a clear ValueError
@@ -634,7 +635,8 @@ def build_stage1_trainer(
         if lr_scheduler is not None:
             save_dict["lr_scheduler"] = lr_scheduler
         # The trainer itself is added once it exists (below); CheckpointSaver only reads save_dict on save.
-        saver = CheckpointSaver(
+        # atomic writes, and the superseded file is removed only after the new one is complete
+        saver = AtomicCheckpointSaver(
             save_dir=str(checkpoint_dir), save_dict=save_dict, save_interval=checkpoint_interval,
             n_saved=n_saved, save_final=True, final_filename="checkpoint_final.pt",
         )
@@ -688,17 +690,30 @@ def load_autoencoder(
         checkpoint: a file written by the trainer's ``CheckpointSaver`` (``config`` + ``network``).
         map_location: device for the weights.
 
+    Returns:
+        the model on ``map_location``.
+
     Raises:
         FileNotFoundError: missing file.
-        ValueError: the file lacks the ``config`` / ``network`` entries.
+        ValueError: the file is truncated, corrupt or not a plain-tensor checkpoint, lacks the ``config`` /
+            ``network`` entries, or belongs to another model (e.g. a stage-2 diffusion checkpoint); the message
+            names the file.
     """
     path = Path(checkpoint)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint file '{path}' does not exist.")
-    state = torch.load(str(path), map_location=map_location, weights_only=True)
-    if not isinstance(state, Mapping) or "config" not in state or "network" not in state:
-        keys = sorted(state) if isinstance(state, Mapping) else type(state).__name__
-        raise ValueError(f"'{path}' is not a stage-1 checkpoint with 'config' and 'network' entries (found {keys}).")
-    model = NeurEPDiffAutoencoder.from_config(state["config"])
-    model.load_state_dict(state["network"])
+    state = load_checkpoint_file(path, map_location=map_location, kind="stage-1 (autoencoder) checkpoint")
+    if "config" not in state or "network" not in state:
+        raise ValueError(
+            f"'{path}' is not a stage-1 checkpoint with 'config' and 'network' entries (found {sorted(state)})."
+        )
+    config = state["config"]
+    looks_stage2 = "ema" in state or (isinstance(config, Mapping) and "num_train_timesteps" in config)
+    hint = " It looks like a stage-2 (diffusion) checkpoint: pass it as the diffusion file." if looks_stage2 else ""
+    try:
+        model = NeurEPDiffAutoencoder.from_config(config)
+    except (TypeError, ValueError, KeyError) as e:
+        raise ValueError(f"'{path}' does not hold a NeurEPDiffAutoencoder configuration ({e}).{hint}") from e
+    try:
+        model.load_state_dict(state["network"])
+    except (RuntimeError, TypeError, AttributeError) as e:
+        raise ValueError(f"the weights in '{path}' do not fit its NeurEPDiffAutoencoder configuration: {e}") from e
     return model.to(map_location)

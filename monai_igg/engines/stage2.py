@@ -22,7 +22,7 @@ import hashlib
 import json
 import logging
 import os
-import re
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -33,7 +33,6 @@ from monai.data import list_data_collate
 from monai.engines import SupervisedEvaluator, SupervisedTrainer
 from monai.handlers import (
     CheckpointLoader,
-    CheckpointSaver,
     StatsHandler,
     TensorBoardStatsHandler,
     ValidationHandler,
@@ -44,6 +43,12 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
+from monai_igg.engines.checkpoint import (
+    AtomicCheckpointSaver,
+    atomic_torch_save,
+    find_latest_checkpoint,
+    load_checkpoint_file,
+)
 from monai_igg.engines.sampler import IGGSampler
 from monai_igg.networks.diffusion import LatentGeodesicDiffusion
 from monai_igg.networks.ema import ExponentialMovingAverage
@@ -135,21 +140,23 @@ class LatentDataset(Dataset):
         }
 
     def save(self, path: str | os.PathLike) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save(self.state(), path)
-        return path
+        """Write the dataset to ``path`` atomically (a reader never sees a half-written cache).
+
+        Returns:
+            the path.
+        """
+        return atomic_torch_save(self.state(), path)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> LatentDataset:
-        """Raises FileNotFoundError / ValueError for a missing or malformed file."""
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"latent cache {str(path)!r} does not exist.")
-        s = torch.load(path, map_location="cpu", weights_only=True)
-        need = {"latents", "templates", "targets", "texts", "text_tokens", "text_mask", "text_pooled"}
-        if not isinstance(s, dict) or not need <= set(s):
-            raise ValueError(f"latent cache {str(path)!r} lacks keys {sorted(need - set(s or {}))}.")
+        """Read a dataset written by :meth:`save` (plain tensors only: ``weights_only=True``).
+
+        Raises:
+            FileNotFoundError: a missing file.
+            ValueError: a truncated, corrupt or foreign file, or one that lacks entries (names the file).
+        """
+        need = ("latents", "templates", "targets", "texts", "text_tokens", "text_mask", "text_pooled")
+        s = load_checkpoint_file(path, map_location="cpu", required_keys=need, kind="latent cache")
         return cls(s["latents"], s["templates"], s["targets"], s["texts"],
                    TextEmbedding(s["text_tokens"], s["text_mask"], s["text_pooled"]), s.get("covariates"),
                    s.get("fingerprint", ""))
@@ -207,7 +214,8 @@ def compute_latents(
         source_key, target_key, text_key, covariate_key: dictionary keys.
         text_length: token length of the stored text embedding (default: the longest text).
         cache_file: ``.pt`` file; when it exists and was made by the same autoencoder it is loaded
-            instead of recomputing; otherwise it is written.
+            instead of recomputing; otherwise (also when it is unreadable, with a warning naming it) it is
+            written, atomically.
         progress: progress bar.
 
     Returns:
@@ -218,12 +226,20 @@ def compute_latents(
     """
     fingerprint = autoencoder_fingerprint(autoencoder)
     if cache_file is not None and Path(cache_file).is_file():
-        cached = LatentDataset.load(cache_file)
+        try:
+            cached: LatentDataset | None = LatentDataset.load(cache_file)
+        except ValueError as e:
+            # a cache is derived data: an unreadable one (e.g. from a killed run) is rebuilt, not fatal
+            msg = f"{e} Recomputing the latents and overwriting it."
+            warnings.warn(msg, RuntimeWarning, stacklevel=2)
+            logger.warning(msg)
+            cached = None
         n = len(data) if hasattr(data, "__len__") and not isinstance(data, DataLoader) else None
-        if cached.fingerprint == fingerprint and (n is None or n == len(cached)):
+        if cached is not None and cached.fingerprint == fingerprint and (n is None or n == len(cached)):
             logger.info("latents loaded from cache %s", cache_file)
             return cached
-        logger.info("latent cache %s is stale (other autoencoder or data size); recomputing", cache_file)
+        if cached is not None:
+            logger.info("latent cache %s is stale (other autoencoder or data size); recomputing", cache_file)
     specs = None
     if isinstance(covariates, CovariateEmbedding):
         specs = covariates.specs
@@ -306,22 +322,36 @@ def load_diffusion(checkpoint: str | os.PathLike, map_location: torch.device | s
         map_location: device of the weights.
         use_ema: load the EMA weights (those used for sampling) when the checkpoint has them.
 
+    Returns:
+        the model on ``map_location``, in eval mode.
+
     Raises:
-        FileNotFoundError: missing file. ValueError: not a stage-2 checkpoint.
+        FileNotFoundError: missing file.
+        ValueError: the file is truncated, corrupt or not a plain-tensor checkpoint, lacks ``config`` /
+            ``network``, or belongs to another model (e.g. a stage-1 autoencoder checkpoint); the message names
+            the file.
     """
     path = Path(checkpoint)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint file {str(path)!r} does not exist.")
-    state = torch.load(str(path), map_location=map_location, weights_only=True)
-    if not isinstance(state, Mapping) or "config" not in state or "network" not in state:
-        keys = sorted(state) if isinstance(state, Mapping) else type(state).__name__
-        raise ValueError(f"{str(path)!r} is not a stage-2 checkpoint with 'config' and 'network' (found {keys}).")
-    model = LatentGeodesicDiffusion.from_config(state["config"])
+    state = load_checkpoint_file(path, map_location=map_location, kind="stage-2 (diffusion) checkpoint")
+    if "config" not in state or "network" not in state:
+        raise ValueError(f"'{path}' is not a stage-2 checkpoint with 'config' and 'network' (found {sorted(state)}).")
+    config = state["config"]
+    looks_stage1 = isinstance(config, Mapping) and "num_train_timesteps" not in config and (
+        "fno_modes" in config or "metric" in config or "downsample" in config
+    )
+    hint = " It looks like a stage-1 (autoencoder) checkpoint: pass it as the autoencoder file." if looks_stage1 else ""
+    try:
+        model = LatentGeodesicDiffusion.from_config(config)
+    except (TypeError, ValueError, KeyError) as e:
+        raise ValueError(f"'{path}' does not hold a LatentGeodesicDiffusion configuration ({e}).{hint}") from e
     weights = state["network"]
     if use_ema and "ema" in state:
         prefix = "module."
         weights = {k[len(prefix):]: v for k, v in state["ema"].items() if k.startswith(prefix)}
-    model.load_state_dict(weights)
+    try:
+        model.load_state_dict(weights)
+    except (RuntimeError, TypeError, AttributeError) as e:
+        raise ValueError(f"the weights in '{path}' do not fit its LatentGeodesicDiffusion configuration: {e}") from e
     return model.to(map_location).eval()
 
 
@@ -517,16 +547,12 @@ def _loss_value(output: Mapping[str, Any]) -> float:
 
 
 def find_last_checkpoint(directory: str | os.PathLike) -> Path | None:
-    """The ``*checkpoint_epoch=N.pt`` (or ``*final*.pt``) with the largest N in ``directory``; ``None`` if none."""
-    d = Path(directory)
-    if not d.is_dir():
-        return None
-    best: tuple[int, Path] | None = None
-    for p in d.glob("*.pt"):
-        m = re.search(r"epoch=(\d+)", p.name)
-        if m and (best is None or int(m.group(1)) > best[0]):
-            best = (int(m.group(1)), p)
-    return best[1] if best else None
+    """Newest checkpoint of ``directory`` that loads (``*checkpoint_epoch=N.pt`` by N, or a newer ``*final*.pt``).
+
+    Unreadable newer files are skipped with a warning naming them; ``None`` when nothing usable is there.
+    See :func:`monai_igg.engines.checkpoint.find_latest_checkpoint`.
+    """
+    return find_latest_checkpoint(directory)
 
 
 def build_stage2_trainer(
@@ -629,17 +655,19 @@ def build_stage2_trainer(
     save_dict = {"network": core, "ema": ema, "optimizer": optimizer, "trainer": trainer,
                  "config": _ConfigState(core)}
     if out is not None:
-        CheckpointSaver(save_dir=str(out), save_dict=save_dict, save_interval=save_interval, n_saved=n_saved,
+        # atomic writes, and the superseded file is removed only after the new one is complete
+        AtomicCheckpointSaver(save_dir=str(out), save_dict=save_dict, save_interval=save_interval, n_saved=n_saved,
                         epoch_level=True, save_final=True, final_filename="checkpoint_final.pt").attach(trainer)
     if resume_from is not None:
         path = Path(resume_from)
         if path.is_dir():
-            found = find_last_checkpoint(path)
+            found = find_latest_checkpoint(path, required_keys=tuple(save_dict))
             if found is None:
-                raise FileNotFoundError(f"resume_from {str(path)!r} holds no checkpoint_epoch=N.pt.")
+                raise FileNotFoundError(f"resume_from {str(path)!r} holds no readable checkpoint_epoch=N.pt.")
             path = found
-        if not path.is_file():
-            raise FileNotFoundError(f"resume_from {str(path)!r} does not exist.")
+        else:
+            # an explicit file gets no fallback, but a clear error instead of a torch / zip one at STARTED
+            load_checkpoint_file(path, required_keys=tuple(save_dict), kind="stage-2 resume checkpoint")
         CheckpointLoader(load_path=str(path), load_dict=save_dict, map_location=device).attach(trainer)
     for h in handlers:
         h.attach(trainer)

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from monai.utils import convert_to_numpy
 from PIL import Image, ImageDraw, ImageFont
 
 __all__ = [
@@ -35,11 +36,8 @@ __all__ = [
 ]
 
 
-def _np(x: Any) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        x = x.as_tensor() if hasattr(x, "as_tensor") else x
-        return x.detach().to("cpu", torch.float32).numpy()
-    return np.asarray(x, dtype=np.float32)
+# MONAI's converter: MetaTensor or tensor on any device, array or nested sequence -> float32 array
+_np = functools.partial(convert_to_numpy, dtype=np.float32, wrap_sequence=True)
 
 
 def _affine_of(template: Any, affine: Any) -> torch.Tensor | None:

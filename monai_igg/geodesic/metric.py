@@ -4,6 +4,10 @@ The operator is diagonal in the Fourier basis, so ``L`` and ``K = L^-1`` are mul
 the real FFT of each vector component by a cached symbol. The Laplacian symbol is the one of the
 periodic 3-point (5/7-point) finite-difference stencil, ``sum_d 2 - 2 cos(2 pi k_d / N_d)``,
 which is what the rest of the core uses for derivatives: the same torus, the same grid.
+
+float16 / bfloat16 fields are transformed in float32 (there are no half-precision FFTs on CPU) and
+returned in their own dtype; energies and inner products of them are float32, which they overflow
+in float16. An empty batch gives an empty result.
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ from typing import Sequence
 
 import torch
 
-from ._checks import check_positive, check_vector_field
+from ._checks import _check_nonempty_spatial, check_positive, check_vector_field, compute_dtype
 
 __all__ = ["FluidMetric"]
 
@@ -95,18 +99,26 @@ class FluidMetric:
             exponent: 1 gives ``L``, -1 gives ``K``, -0.5 gives ``K^(1/2)``.
 
         Returns:
-            tensor of the shape and dtype of ``x``.
+            tensor of the shape and dtype of ``x`` (float16 / bfloat16 are computed in float32).
 
         Raises:
-            ValueError: if ``x`` is not ``(B, C, H, W)`` or ``(B, C, D, H, W)``.
+            ValueError: if ``x`` is not a floating ``(B, C, H, W)`` or ``(B, C, D, H, W)`` tensor or has
+                an empty spatial axis.
         """
         if not isinstance(x, torch.Tensor) or x.ndim not in (4, 5):
             shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
             raise ValueError(f"`x` must have shape (B, C, *S) with 2 or 3 spatial dims, got {shape}.")
+        if not x.is_floating_point():
+            raise ValueError(f"`x` must be a floating point tensor, got dtype {x.dtype}.")
+        _check_nonempty_spatial(x, "x", 2)
+        if x.numel() == 0:  # B == 0 or C == 0: the FFT backends reject empty batches
+            return x.clone()
         spatial = tuple(x.shape[2:])
         dims = tuple(range(2, x.ndim))
-        sym = self.symbol(spatial, exponent, device=x.device, dtype=x.dtype)
-        return torch.fft.irfftn(torch.fft.rfftn(x, dim=dims) * sym, s=spatial, dim=dims)
+        work = compute_dtype(x.dtype)
+        sym = self.symbol(spatial, exponent, device=x.device, dtype=work)
+        out = torch.fft.irfftn(torch.fft.rfftn(x.to(work), dim=dims) * sym, s=spatial, dim=dims)
+        return out.to(x.dtype)
 
     def momentum(self, v: torch.Tensor) -> torch.Tensor:
         """``m = L v``.
@@ -143,13 +155,14 @@ class FluidMetric:
             w: field of the same shape.
 
         Returns:
-            tensor ``(B,)``.
+            tensor ``(B,)`` (float32 for float16 / bfloat16 fields).
         """
         check_vector_field(u, "u")
         check_vector_field(w, "w")
         if u.shape != w.shape:
             raise ValueError(f"`u` and `w` must have the same shape, got {tuple(u.shape)} and {tuple(w.shape)}.")
-        return (self.apply(u, 1.0) * w).flatten(1).sum(1)
+        work = compute_dtype(u.dtype)
+        return (self.apply(u.to(work), 1.0) * w.to(work)).flatten(1).sum(1)
 
     def energy(self, v: torch.Tensor) -> torch.Tensor:
         """Kinetic energy ``(L v, v)`` summed over voxels and components.
@@ -160,16 +173,20 @@ class FluidMetric:
             v: velocity ``(B, D, *S)``.
 
         Returns:
-            tensor ``(B,)``, >= 0.
+            tensor ``(B,)``, >= 0 (float32 for float16 / bfloat16 fields).
         """
         check_vector_field(v, "v")
+        work = compute_dtype(v.dtype)
+        if v.shape[0] == 0:
+            return v.new_zeros(0, dtype=work)
+        v = v.to(work)
         spatial = tuple(v.shape[2:])
         dims = tuple(range(2, v.ndim))
         vh = torch.fft.rfftn(v, dim=dims)
-        sym = self.symbol(spatial, 1.0, device=v.device, dtype=v.dtype)
+        sym = self.symbol(spatial, 1.0, device=v.device, dtype=work)
         # rfft keeps half of the last axis: interior frequencies stand for two conjugate terms.
         n_last = spatial[-1]
-        weight = torch.full((n_last // 2 + 1,), 2.0, dtype=v.dtype, device=v.device)
+        weight = torch.full((n_last // 2 + 1,), 2.0, dtype=work, device=v.device)
         weight[0] = 1.0
         if n_last % 2 == 0:
             weight[-1] = 1.0

@@ -25,7 +25,6 @@ would cost more than shooting EPDiff itself.
 
 from __future__ import annotations
 
-import itertools
 import math
 from typing import Any, Mapping, Optional, Sequence, Union
 
@@ -35,6 +34,7 @@ from monai.networks.blocks import ADN
 from monai.networks.layers import Conv
 
 from monai_igg.geodesic import FluidMetric, integrate, shoot, warp
+from monai_igg.geodesic.spectral import fourier_upsample, metric_symbol  # noqa: F401 (re-exported)
 from monai_igg.networks.fno import LatentGeodesicPropagator
 
 __all__ = [
@@ -160,76 +160,6 @@ class NeurEPDiffEncoder(nn.Module):
     def forward(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """(B, C_in, *S) x 2 -> (B, latent_channels, *S / downsample); validated by the autoencoder."""
         return self.head(self.features(torch.cat([source, target], dim=1)))
-
-
-def _pad_spectrum(xf: torch.Tensor, small: tuple, size: tuple) -> torch.Tensor:
-    """Zero-pad an ``rfftn`` spectrum of grid ``small`` to the ``rfftn`` layout of grid ``size``."""
-    out = xf.new_zeros((*xf.shape[:2], *size[:-1], size[-1] // 2 + 1))
-    per_axis = []
-    for n, big in zip(small[:-1], size[:-1]):
-        pos, neg = (n + 1) // 2, (n - 1) // 2  # k = 0..pos-1 and k = -neg..-1, no Nyquist
-        blocks = [(slice(0, pos), slice(0, pos))]
-        if neg > 0:
-            blocks.append((slice(n - neg, n), slice(big - neg, big)))
-        per_axis.append(blocks)
-    last = (small[-1] + 1) // 2
-    for combo in itertools.product(*per_axis):
-        src = (slice(None), slice(None), *[c[0] for c in combo], slice(0, last))
-        dst = (slice(None), slice(None), *[c[1] for c in combo], slice(0, last))
-        out[dst] = xf[src]
-    return out
-
-
-def fourier_upsample(
-    x: torch.Tensor, spatial_size: Sequence[int], multiplier: Optional[torch.Tensor] = None
-) -> torch.Tensor:
-    """Band-limited (trigonometric) interpolation of a periodic field onto a finer grid.
-
-    The spectrum of ``x`` is zero-padded: every frequency strictly below the coarse Nyquist
-    frequency is kept, the Nyquist bin of an even axis is dropped (it has no unique continuation).
-    A field made of those frequencies is reproduced exactly at the fine grid points, and the
-    operation commutes with periodic shifts: it is the interpolation that matches the torus.
-
-    Args:
-        x: ``(N, C, *s)`` real tensor.
-        spatial_size: target ``S`` with ``S[d] >= s[d]`` for every axis.
-        multiplier: optional Fourier multiplier on the ``rfftn`` grid of ``S``
-            (shape ``(*S[:-1], S[-1] // 2 + 1)``), applied in the same pass (e.g. the symbol of ``K``),
-            so that interpolation and smoothing cost a single full-resolution inverse FFT.
-
-    Returns:
-        ``(N, C, *S)``.
-
-    Raises:
-        ValueError: wrong number of axes or a target smaller than ``x``.
-    """
-    small = tuple(x.shape[2:])
-    size = tuple(int(n) for n in spatial_size)
-    if len(size) != len(small) or any(b < a for a, b in zip(small, size)):
-        raise ValueError(f"spatial_size {size} must have {len(small)} entries >= the input size {small}.")
-    dims = tuple(range(2, x.ndim))
-    xf = torch.fft.rfftn(x, dim=dims)
-    if size != small:
-        # irfftn divides by the number of fine voxels
-        xf = _pad_spectrum(xf, small, size) * (math.prod(size) / math.prod(small))
-    elif multiplier is None:
-        return x
-    if multiplier is not None:
-        xf = xf * multiplier
-    return torch.fft.irfftn(xf, s=size, dim=dims)
-
-
-def metric_symbol(metric: FluidMetric, spatial_shape: Sequence[int], exponent: float, device=None, dtype=None):
-    """Fourier symbol of ``L^exponent`` on the ``rfftn`` grid of ``spatial_shape``.
-
-    Obtained from :meth:`FluidMetric.apply` on a unit impulse, so it is exactly the operator the
-    geodesic core applies, whatever its discretisation. Shape ``(*S[:-1], S[-1] // 2 + 1)``, real.
-    """
-    shape = tuple(int(n) for n in spatial_shape)
-    delta = torch.zeros((1, 1, *shape), dtype=torch.float64)
-    delta[(0, 0) + (0,) * len(shape)] = 1.0
-    sym = torch.fft.rfftn(metric.apply(delta, exponent), dim=tuple(range(2, 2 + len(shape))))[0, 0].real
-    return sym.to(device=device, dtype=dtype or torch.get_default_dtype())
 
 
 class NeurEPDiffDecoder(nn.Module):

@@ -41,7 +41,8 @@ from monai.networks.nets import DiffusionModelUNet
 from torch import nn
 
 from monai_igg.geodesic import spatial_gradient
-from monai_igg.networks.text import CovariateEmbedding, CovariateSpec, TextEmbedding
+from monai_igg.networks.covariates import CovariateEmbedding, CovariateSpec
+from monai_igg.networks.text import TextEmbedding
 
 __all__ = ["LatentGeodesicDiffusion", "template_gradient"]
 

@@ -1,4 +1,4 @@
-"""Dual classifier-free guidance (IGG eq. for the guided noise) and noise-scheduler helpers.
+"""Dual classifier-free guidance (IGG eq. for the guided noise).
 
 The guided noise of IGG combines three predictions of one network:
 
@@ -9,11 +9,7 @@ the three conditions in **one** batched UNet call (concatenated along the batch)
 conditions whose weight ``(1 - s_I, s_I - s_T, s_T)`` is exactly zero (e.g. ``s_I = s_T = 1`` needs
 only the fully conditioned prediction).
 
-Schedulers are MONAI's: :func:`build_scheduler` makes a ``DDPMScheduler`` (the paper: T = 500, here
-with a cosine schedule by default) or a ``DDIMScheduler`` for few-step sampling, both with
-``clip_sample=False`` because the normalised latents are unit-variance and clipping the predicted
-``z_0`` to [-1, 1] would cut real latent values. :func:`set_inference_timesteps` sets evenly spaced
-DDIM timesteps that agree with the step size ``T // n`` that MONAI's ``DDIMScheduler.step`` assumes.
+The noise schedulers are in :mod:`monai_igg.networks.schedulers`.
 """
 
 from __future__ import annotations
@@ -22,14 +18,14 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
-from monai.networks.schedulers import DDIMScheduler, DDPMScheduler
+
+# the scheduler helpers lived here before networks.schedulers; kept importable from this module
+from monai_igg.networks.schedulers import build_scheduler, set_inference_timesteps  # noqa: F401
 
 __all__ = [
     "dual_guidance",
     "check_guidance_scales",
     "guided_noise",
-    "build_scheduler",
-    "set_inference_timesteps",
 ]
 
 
@@ -136,69 +132,3 @@ def guided_noise(
     for e, i in zip(eps, active):
         preds[i] = e
     return _combine(preds, weights)
-
-
-def build_scheduler(name: str = "ddpm", num_train_timesteps: int = 500, schedule: str = "cosine",
-                    clip_sample: bool = False, **kwargs: Any) -> DDPMScheduler | DDIMScheduler:
-    """A MONAI noise scheduler.
-
-    Args:
-        name: ``"ddpm"`` or ``"ddim"``.
-        num_train_timesteps: T of the diffusion (paper: 500).
-        schedule: MONAI noise-schedule name (``"cosine"``, ``"linear_beta"``, ``"scaled_linear_beta"``, ...).
-        clip_sample: clip the predicted clean sample (off: latents are not bounded by 1).
-        kwargs: further scheduler arguments (``prediction_type``, ``variance_type``, ...).
-
-    Raises:
-        ValueError: unknown ``name``.
-    """
-    key = name.lower()
-    if key == "ddpm":
-        return DDPMScheduler(num_train_timesteps=num_train_timesteps, schedule=schedule,
-                             clip_sample=clip_sample, **kwargs)
-    if key == "ddim":
-        return DDIMScheduler(num_train_timesteps=num_train_timesteps, schedule=schedule,
-                             clip_sample=clip_sample, **kwargs)
-    raise ValueError(f"name must be 'ddpm' or 'ddim', got {name!r}.")
-
-
-def set_inference_timesteps(scheduler: Any, num_inference_steps: int | None,
-                            device: torch.device | str | None = None) -> torch.Tensor:
-    """Prepare ``scheduler`` for sampling with ``num_inference_steps`` steps; return its timesteps.
-
-    DDPM: MONAI's ``DDPMScheduler.step`` always steps ``t -> t - 1``, so it is only correct with all
-    ``num_train_timesteps`` steps; anything else raises. DDIM: MONAI 1.6 spaces the timesteps by
-    ``linspace(T-1, 0, n).round()`` while ``step`` assumes a stride of ``k = T // n``; the timesteps are set
-    here to ``n k - 1, (n - 1) k - 1, ..., k - 1`` (``T - 1`` first when ``n`` divides ``T``) so that every
-    step lands on the next timestep and the last one on the clean sample.
-    Other schedulers use their own ``set_timesteps``.
-
-    Args:
-        scheduler: a MONAI scheduler.
-        num_inference_steps: number of denoising steps (``None``: all training steps).
-        device: device of the timesteps.
-
-    Raises:
-        ValueError: ``num_inference_steps`` < 1, > T, or != T for DDPM.
-    """
-    t_train = int(scheduler.num_train_timesteps)
-    n = t_train if num_inference_steps is None else int(num_inference_steps)
-    if not 1 <= n <= t_train:
-        raise ValueError(f"num_inference_steps must be in [1, {t_train}], got {num_inference_steps}.")
-    if isinstance(scheduler, DDPMScheduler):
-        if n != t_train:
-            raise ValueError(
-                f"DDPMScheduler steps t -> t-1 and needs num_inference_steps == num_train_timesteps "
-                f"({t_train}), got {n}; use a DDIMScheduler for fewer steps."
-            )
-        scheduler.set_timesteps(n, device=device)
-        return scheduler.timesteps
-    scheduler.set_timesteps(n, device=device)
-    if isinstance(scheduler, DDIMScheduler):
-        # t_k = (n - k) * stride - 1: consecutive steps differ by the stride that step() assumes and the
-        # last step (t = stride - 1) lands on "t = -1", the clean sample
-        stride = t_train // n
-        offset = int(getattr(scheduler, "steps_offset", 0))
-        ts = (n - torch.arange(n, device=device)) * stride - 1 + offset
-        scheduler.timesteps = ts.clamp_max(t_train - 1).long()
-    return scheduler.timesteps

@@ -1,4 +1,4 @@
-"""Text encoders and covariate tokens: the conditioning tokens of the latent geodesic diffusion.
+"""Text encoders: the instruction tokens of the latent geodesic diffusion.
 
 Every encoder maps a list of strings to a :class:`TextEmbedding` — token embeddings ``(B, L, E)`` and
 their mask ``(B, L)`` for cross-attention, plus a pooled vector ``(B, E)``. Embeddings are cached by
@@ -14,24 +14,29 @@ Implementations:
   hub id already present in the local Hugging Face cache (no download unless explicitly allowed).
 - :class:`PrecomputedTextEncoder`: embeddings precomputed into a ``.pt`` or ``.npz`` file.
 
-:class:`CovariateEmbedding` turns numeric covariates (interval, age, sex, diagnosis, ...) into one token
-each — Fourier features of a continuous scalar through an MLP, a learned embedding for a category —
-so that dose-response ("more years, more atrophy") need not be read from the wording of a sentence.
+The covariate tokens (interval, age, sex, diagnosis) are in :mod:`monai_igg.networks.covariates`.
 """
 
 from __future__ import annotations
 
-import math
 import os
+import pickle
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from torch import nn
+
+# the covariate tokens live in their own module; re-exported here for code written against earlier versions
+from monai_igg.networks.covariates import (  # noqa: F401
+    DEFAULT_COVARIATES,
+    CovariateEmbedding,
+    CovariateSpec,
+    covariates_to_tensor,
+)
 
 __all__ = [
     "TextEmbedding",
@@ -39,10 +44,6 @@ __all__ = [
     "MiniLMTextEncoder",
     "CLIPTextEncoder",
     "PrecomputedTextEncoder",
-    "CovariateSpec",
-    "CovariateEmbedding",
-    "covariates_to_tensor",
-    "DEFAULT_COVARIATES",
     "minilm_model_path",
 ]
 
@@ -146,6 +147,26 @@ class TextEmbedding:
 # --------------------------------------------------------------------------------------------------
 # the interface with caching
 # --------------------------------------------------------------------------------------------------
+def _safe_torch_load(path: Path, what: str) -> Any:
+    """``torch.load(weights_only=True)`` whose failures name the file (a pickle payload is refused, not run).
+
+    Raises:
+        ValueError: the file is truncated, corrupt or holds more than tensors and plain containers.
+    """
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError) as e:
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        # torch's refusal text is mostly generic advice; the line naming the global / opcode is the cause
+        cause = " ".join(ln for ln in lines if "GLOBAL" in ln or "operand" in ln) or (
+            f"{type(e).__name__}: {lines[0].split('. ')[0]}" if lines else type(e).__name__
+        )
+        raise ValueError(
+            f"{what} {str(path)!r} is corrupt, truncated or holds more than tensors and plain containers; "
+            f"it was read with weights_only=True, so nothing in it was run ({cause})."
+        ) from e
+
+
 class TextEncoder(ABC):
     """Texts -> :class:`TextEmbedding`, with a per-text cache.
 
@@ -179,7 +200,7 @@ class TextEncoder(ABC):
     def _load_cache_file(self) -> None:
         if self.cache_file is None or not self.cache_file.exists():
             return
-        payload = torch.load(self.cache_file, map_location="cpu", weights_only=True)
+        payload = _safe_torch_load(self.cache_file, "text-encoder cache_file")
         if not isinstance(payload, dict) or payload.get("identifier") != self.identifier:
             raise ValueError(
                 f"cache_file {str(self.cache_file)!r} was written by encoder "
@@ -468,7 +489,7 @@ class PrecomputedTextEncoder(TextEncoder):
     def _read(self, path: Path) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
         suffix = path.suffix.lower()
         if suffix in (".pt", ".pth"):
-            data = torch.load(path, map_location="cpu", weights_only=True)
+            data = _safe_torch_load(path, "precomputed text embeddings")
             if not isinstance(data, dict):
                 raise ValueError(f"path {str(path)!r}: expected a dict, got {type(data).__name__}.")
             if "texts" in data and "embeddings" in data:
@@ -503,243 +524,3 @@ class PrecomputedTextEncoder(TextEncoder):
         if missing:
             raise ValueError(f"texts not found in {str(self.path)!r}: {missing[:5]}.")
         return [self._table[t] for t in texts]
-
-
-# --------------------------------------------------------------------------------------------------
-# covariate tokens
-# --------------------------------------------------------------------------------------------------
-@dataclass
-class CovariateSpec:
-    """One numeric covariate that becomes one conditioning token.
-
-    Args:
-        name: key in a covariate mapping (e.g. ``"interval_years"``); also the order in a ``(B, K)`` tensor.
-        kind: ``"continuous"`` (Fourier features of ``(x - center) / scale`` -> MLP) or ``"categorical"``.
-        center, scale: normalisation of a continuous value.
-        categories: labels of a categorical covariate; a value may be the label or its integer index.
-        aliases: other keys accepted for this covariate in a mapping (e.g. ``("interval",)``).
-    """
-
-    name: str
-    kind: str = "continuous"
-    center: float = 0.0
-    scale: float = 1.0
-    categories: tuple[str, ...] = ()
-    aliases: tuple[str, ...] = field(default_factory=tuple)
-
-    def __post_init__(self) -> None:
-        if self.kind not in ("continuous", "categorical"):
-            raise ValueError(
-                f"kind of covariate {self.name!r} must be 'continuous' or 'categorical', got {self.kind!r}."
-            )
-        if self.kind == "categorical" and len(self.categories) < 1:
-            raise ValueError(f"categorical covariate {self.name!r} needs categories.")
-        if self.kind == "continuous" and not self.scale > 0:
-            raise ValueError(f"scale of covariate {self.name!r} must be > 0, got {self.scale}.")
-        self.categories = tuple(str(c) for c in self.categories)
-        self.aliases = tuple(self.aliases)
-
-    @classmethod
-    def from_any(cls, spec: CovariateSpec | Mapping[str, Any]) -> CovariateSpec:
-        return spec if isinstance(spec, CovariateSpec) else cls(**dict(spec))
-
-    def encode_value(self, value: Any) -> float:
-        """A raw value -> float (category index for a categorical); ``None`` / NaN -> NaN (missing)."""
-        if value is None:
-            return math.nan
-        if isinstance(value, torch.Tensor):
-            value = value.item()
-        if isinstance(value, np.generic):
-            value = value.item()
-        if self.kind == "categorical":
-            if isinstance(value, str):
-                if value.strip() == "":
-                    return math.nan
-                lowered = [c.lower() for c in self.categories]
-                if value.lower() not in lowered:
-                    raise ValueError(
-                        f"covariate {self.name!r}: unknown category {value!r}, expected {self.categories}."
-                    )
-                return float(lowered.index(value.lower()))
-            v = float(value)
-            if math.isnan(v):
-                return v
-            if v != int(v) or not 0 <= v < len(self.categories):
-                raise ValueError(
-                    f"covariate {self.name!r}: index {value!r} outside 0..{len(self.categories) - 1}."
-                )
-            return v
-        if isinstance(value, str):
-            if value.strip() == "":
-                return math.nan
-            try:
-                return float(value)
-            except ValueError as err:
-                raise ValueError(f"covariate {self.name!r}: {value!r} is not a number.") from err
-        return float(value)
-
-
-#: interval (years), age (years), sex, diagnosis — the brain covariates of the data issue.
-DEFAULT_COVARIATES: tuple[CovariateSpec, ...] = (
-    CovariateSpec("interval_years", "continuous", center=0.0, scale=5.0, aliases=("interval",)),
-    CovariateSpec("age", "continuous", center=75.0, scale=10.0),
-    CovariateSpec("sex", "categorical", categories=("F", "M")),
-    CovariateSpec("diagnosis", "categorical", categories=("CN", "MCI", "AD")),
-)
-
-
-def covariates_to_tensor(specs: Sequence[CovariateSpec | Mapping[str, Any]], covariates: Any, batch_size: int,
-                         device: Any = None) -> torch.Tensor:
-    """Covariates in any accepted form -> ``(B, K)`` float (category indices; NaN = missing).
-
-    Args:
-        specs: the covariate specs, in column order.
-        covariates: ``None`` (all missing), a ``(B, K)`` / ``(K,)`` tensor or array in spec order, a
-            mapping ``name -> values (B,)`` or scalar, or a sequence of ``B`` mappings.
-        batch_size: B.
-
-    Raises:
-        ValueError: wrong shape, wrong batch length, unknown category, or an unknown key.
-    """
-    specs = [CovariateSpec.from_any(x) for x in specs]
-    k = len(specs)
-    if covariates is None:
-        return torch.full((batch_size, k), math.nan, device=device)
-    if isinstance(covariates, (torch.Tensor, np.ndarray)):
-        t = torch.as_tensor(covariates, dtype=torch.float32, device=device)
-        if t.ndim == 1:
-            t = t[None].expand(batch_size, -1)
-        if t.ndim != 2 or t.shape[1] != k or t.shape[0] not in (1, batch_size):
-            raise ValueError(
-                f"covariates tensor must be (B, K) = ({batch_size}, {k}) in the order "
-                f"{[s.name for s in specs]}, got shape {tuple(t.shape)}."
-            )
-        t = t.expand(batch_size, -1).clone()
-        for j, s in enumerate(specs):
-            if s.kind == "categorical":
-                col = t[:, j]
-                bad = ~torch.isnan(col) & ((col != col.round()) | (col < 0) | (col >= len(s.categories)))
-                if bad.any():
-                    raise ValueError(f"covariate {s.name!r}: indices outside 0..{len(s.categories) - 1}.")
-        return t
-    if isinstance(covariates, Mapping):
-        known = {s.name for s in specs} | {a for s in specs for a in s.aliases}
-        unknown = [key for key in covariates if key not in known]
-        if unknown:
-            raise ValueError(f"covariates has unknown keys {unknown}; known: {sorted(known)}.")
-        out = torch.full((batch_size, k), math.nan)
-        for j, s in enumerate(specs):
-            key = next((n for n in (s.name, *s.aliases) if n in covariates), None)
-            if key is None:
-                continue
-            values = covariates[key]
-            if isinstance(values, (torch.Tensor, np.ndarray)):
-                values = list(np.asarray(values.detach().cpu() if isinstance(values, torch.Tensor) else values)
-                              .reshape(-1))
-            elif isinstance(values, (str, int, float)) or values is None:
-                values = [values]
-            values = list(values)
-            if len(values) == 1:
-                values = values * batch_size
-            if len(values) != batch_size:
-                raise ValueError(f"covariate {s.name!r} has {len(values)} values for batch size {batch_size}.")
-            out[:, j] = torch.tensor([s.encode_value(v) for v in values])
-        return out.to(device)
-    if isinstance(covariates, Sequence) and all(isinstance(c, Mapping) for c in covariates):
-        if len(covariates) != batch_size:
-            raise ValueError(f"covariates has {len(covariates)} entries for batch size {batch_size}.")
-        rows = [covariates_to_tensor(specs, c, 1) for c in covariates]
-        return torch.cat(rows).to(device)
-    raise ValueError(f"covariates of type {type(covariates).__name__} not understood.")
-
-
-class CovariateEmbedding(nn.Module):
-    """Numeric covariates -> one token each ``(B, K, embed_dim)``; missing values -> learned null tokens.
-
-    A continuous value ``u = (x - center) / scale`` becomes ``[u, sin(2^k pi u / R), cos(2^k pi u / R)]``
-    for ``k < num_frequencies`` (``R = frequency_range``; the raw ``u`` keeps monotone trends easy to
-    represent), passed through ``Linear -> SiLU -> Linear``. A categorical value indexes an
-    ``nn.Embedding``. A missing value (NaN / ``None`` / absent key) gives that covariate's learned
-    null token, so a partly known subject is still usable; :meth:`null_tokens` is the token set used
-    when the whole text condition is dropped.
-
-    Args:
-        specs: the covariates (``CovariateSpec`` or dicts of its fields), in token order.
-        embed_dim: token dimension (the diffusion network's ``cross_attention_dim``).
-        num_frequencies: Fourier frequencies per continuous covariate.
-        frequency_range: ``R`` above; values of ``|u|`` up to about ``R`` are resolved without aliasing.
-        hidden_dim: MLP width (default ``embed_dim``).
-    """
-
-    def __init__(self, specs: Sequence[CovariateSpec | Mapping[str, Any]], embed_dim: int,
-                 num_frequencies: int = 6, frequency_range: float = 4.0, hidden_dim: int | None = None):
-        super().__init__()
-        self.specs = [CovariateSpec.from_any(s) for s in specs]
-        if len(self.specs) == 0:
-            raise ValueError("specs must name at least one covariate (use covariates=None for none).")
-        names = [s.name for s in self.specs]
-        if len(set(names)) != len(names):
-            raise ValueError(f"covariate names must be unique, got {names}.")
-        if embed_dim < 1 or num_frequencies < 0 or frequency_range <= 0:
-            raise ValueError(
-                f"embed_dim >= 1, num_frequencies >= 0 and frequency_range > 0 required, got "
-                f"{embed_dim}, {num_frequencies}, {frequency_range}."
-            )
-        self.embed_dim = int(embed_dim)
-        hidden = int(hidden_dim or embed_dim)
-        self.register_buffer(
-            "frequencies", (2.0 ** torch.arange(num_frequencies, dtype=torch.float32)) * math.pi / frequency_range,
-            persistent=False,
-        )
-        self.encoders = nn.ModuleList()
-        for s in self.specs:
-            if s.kind == "continuous":
-                self.encoders.append(
-                    nn.Sequential(nn.Linear(1 + 2 * num_frequencies, hidden), nn.SiLU(), nn.Linear(hidden, embed_dim))
-                )
-            else:
-                self.encoders.append(nn.Embedding(len(s.categories), embed_dim))
-        # missing-value tokens, one per covariate; small init keeps early training near "no information"
-        self.null = nn.Parameter(torch.randn(len(self.specs), embed_dim) * 0.02)
-
-    @property
-    def num_tokens(self) -> int:
-        return len(self.specs)
-
-    def to_tensor(self, covariates: Any, batch_size: int, device: Any = None) -> torch.Tensor:
-        """Covariates -> ``(B, K)`` float; see :func:`covariates_to_tensor`."""
-        return covariates_to_tensor(self.specs, covariates, batch_size, device=device)
-
-    def null_tokens(self, batch_size: int) -> torch.Tensor:
-        """The all-missing tokens ``(B, K, embed_dim)`` (gradients reach :attr:`null`)."""
-        return self.null[None].expand(batch_size, -1, -1)
-
-    def forward(self, covariates: Any, batch_size: int | None = None) -> torch.Tensor:
-        """Embed covariates.
-
-        Args:
-            covariates: any form accepted by :meth:`to_tensor` (a ``(B, K)`` tensor is used as is).
-            batch_size: B; required unless ``covariates`` is a 2D tensor.
-
-        Returns:
-            tokens ``(B, K, embed_dim)``.
-        """
-        if batch_size is None:
-            if not (isinstance(covariates, torch.Tensor) and covariates.ndim == 2):
-                raise ValueError("batch_size is required unless covariates is a (B, K) tensor.")
-            batch_size = covariates.shape[0]
-        device = self.null.device
-        x = self.to_tensor(covariates, batch_size, device=device).to(self.null.dtype)
-        tokens = []
-        for j, (s, enc) in enumerate(zip(self.specs, self.encoders)):
-            col = x[:, j]
-            missing = torch.isnan(col)
-            filled = torch.where(missing, torch.zeros_like(col), col)
-            if s.kind == "continuous":
-                u = ((filled - s.center) / s.scale)[:, None]
-                ang = u * self.frequencies.to(u.dtype)
-                tok = enc(torch.cat([u, torch.sin(ang), torch.cos(ang)], dim=1))
-            else:
-                tok = enc(filled.long())
-            tokens.append(torch.where(missing[:, None], self.null[j].expand_as(tok), tok))
-        return torch.stack(tokens, dim=1)

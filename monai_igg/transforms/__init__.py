@@ -5,10 +5,8 @@ dictionary transforms ``Food`` take ``keys`` and ``allow_missing_keys`` like MON
 """
 
 from ._sitk import affine_to_sitk_geometry, array_to_sitk, sitk_geometry_to_affine, sitk_to_array
-from .alignment import (
+from .affine_registration import (
     DEFAULT_ALIGN_META_KEY,
-    AffineAlign,
-    AffineAlignd,
     alignment_info,
     apply_template_alignment,
     invert_template_alignment,
@@ -17,6 +15,7 @@ from .alignment import (
     transform_from_info,
     transform_points,
 )
+from .alignment import AffineAlign, AffineAlignd
 from .bias_field import N4BiasFieldCorrection, N4BiasFieldCorrectiond
 from .checks import (
     CheckFilesExistd,

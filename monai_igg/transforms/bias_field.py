@@ -7,23 +7,22 @@ so the corrected image ``img / exp(log b)`` keeps the input grid, affine and met
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Hashable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import SimpleITK as sitk
-import torch
 from monai.config import KeysCollection
 from monai.transforms import MapTransform, Transform
-from monai.utils import ensure_tuple
+from monai.utils import convert_to_numpy, ensure_tuple
 
 from ._sitk import array_to_sitk, get_affine, make_like, sitk_to_array
 
+# MONAI's converter handles MetaTensor, tensors on any device, arrays and nested sequences
+_to_numpy = functools.partial(convert_to_numpy, wrap_sequence=True)
+
 __all__ = ["N4BiasFieldCorrection", "N4BiasFieldCorrectiond"]
-
-
-def _np(x: Any) -> np.ndarray:
-    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
 class N4BiasFieldCorrection(Transform):
@@ -92,7 +91,7 @@ class N4BiasFieldCorrection(Transform):
             # Otsu separates head from background; voxels below the threshold get 0
             m = sitk.OtsuThreshold(image, 0, 1, self.otsu_bins)
         else:
-            m_arr = _np(mask)
+            m_arr = _to_numpy(mask)
             if m_arr.ndim == len(spatial_shape) + 1:
                 m_arr = m_arr[0]
             if tuple(m_arr.shape) != tuple(spatial_shape):
@@ -117,7 +116,7 @@ class N4BiasFieldCorrection(Transform):
         Raises:
             ValueError: bad shapes, or a mask with too few (positive) voxels.
         """
-        arr = _np(img).astype(np.float32)
+        arr = _to_numpy(img).astype(np.float32)
         if arr.ndim not in (3, 4):
             raise ValueError(f"img must be channel-first 2D or 3D (C, H, W[, D]), got shape {tuple(arr.shape)}.")
         r = arr.ndim - 1
@@ -151,7 +150,7 @@ class N4BiasFieldCorrection(Transform):
     def __call__(self, img: Any, mask: Any = None) -> Any:  # type: ignore[override]
         """Args: img ``(C, *S)``; mask ``(*S)``/``(1, *S)`` or None (Otsu).
         Returns: the corrected image, same type, shape, affine and metadata."""
-        arr = _np(img).astype(np.float32)
+        arr = _to_numpy(img).astype(np.float32)
         log_b = self.log_bias_field(img, mask)
         return make_like(arr / np.exp(log_b), img)
 
@@ -190,7 +189,7 @@ class N4BiasFieldCorrectiond(MapTransform):
                 raise ValueError(f"mask_key {self.mask_key!r} missing from the data (keys: {sorted(map(str, d))}).")
             mask = d[self.mask_key]
         for key in self.key_iterator(d):
-            arr = _np(d[key]).astype(np.float32)
+            arr = _to_numpy(d[key]).astype(np.float32)
             log_b = self.corrector.log_bias_field(d[key], mask)
             if self.bias_key_postfix:
                 d[f"{key}_{self.bias_key_postfix}"] = make_like(np.exp(log_b), d[key])

@@ -1,7 +1,7 @@
 """Free-text instructions -> covariates: the inverse of :class:`~monai_igg.transforms.BuildInstruction`.
 
 The conditioning the model relies on lives in numeric / categorical covariate tokens
-(:data:`monai_igg.networks.text.DEFAULT_COVARIATES`), while users type free text such as
+(:data:`monai_igg.networks.covariates.DEFAULT_COVARIATES`), while users type free text such as
 ``"75-year-old male, Alzheimer's disease; follow-up after 4 years"``. :func:`parse_instruction`
 reads the covariates it can find in such a text and returns only those, normalised::
 

@@ -11,6 +11,7 @@ Where the image lives decides how the mask gets there:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Hashable, Mapping
 from typing import Any
 
@@ -20,17 +21,17 @@ import torch
 from monai.config import KeysCollection
 from monai.data import MetaTensor
 from monai.transforms import MapTransform, Transform
+from monai.utils import convert_to_numpy
 
 from ._sitk import get_affine, make_like, resample_channels
 from .alignment import DEFAULT_ALIGN_META_KEY, AffineAlign, load_reference, transform_from_info
 
+# MONAI's converter handles MetaTensor, tensors on any device, arrays and nested sequences
+_to_numpy = functools.partial(convert_to_numpy, wrap_sequence=True)
+
 __all__ = ["AtlasSkullStrip", "AtlasSkullStripd"]
 
 _SPACES = ("auto", "template", "source")
-
-
-def _np(x: Any) -> np.ndarray:
-    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
 class AtlasSkullStrip(Transform):
@@ -126,7 +127,7 @@ class AtlasSkullStrip(Transform):
         Raises:
             ValueError: spatial rank differs from the template mask's, or no transform available.
         """
-        arr = _np(img)
+        arr = _to_numpy(img)
         if arr.ndim - 1 != self.spatial_dims:
             raise ValueError(
                 f"img must have {self.spatial_dims} spatial dims like template_mask {tuple(self.mask.shape)}, "
@@ -141,8 +142,8 @@ class AtlasSkullStrip(Transform):
 
     def apply_mask(self, img: Any, mask: Any) -> Any:
         """Set voxels of ``img`` ``(C, *S)`` outside ``mask`` ``(1, *S)`` to ``fill_value``."""
-        arr = _np(img)
-        m = _np(mask) > 0
+        arr = _to_numpy(img)
+        m = _to_numpy(mask) > 0
         if m.shape[1:] != arr.shape[1:]:
             raise ValueError(f"mask spatial shape {m.shape[1:]} must match the image's {arr.shape[1:]}.")
         out = np.where(m, arr, np.asarray(self.fill_value, dtype=arr.dtype))
@@ -202,7 +203,8 @@ class AtlasSkullStripd(MapTransform):
             else:
                 r = self.stripper.spatial_dims
                 m = resample_channels(
-                    _np(ref_mask), get_affine(ref_mask, r), _np(img).shape[1:], get_affine(img, r), None, "nearest"
+                    _to_numpy(ref_mask), get_affine(ref_mask, r), _to_numpy(img).shape[1:], get_affine(img, r), None,
+                    "nearest",
                 )
                 mask = make_like(m, img, dtype=torch.float32) if isinstance(img, torch.Tensor) else m
             if first_mask is None:

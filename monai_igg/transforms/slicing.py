@@ -10,16 +10,20 @@ normal to a world axis, e.g. an axial slice of an RAS volume).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Hashable, Mapping
 from typing import Any
 
 import numpy as np
-import torch
 from monai.config import KeysCollection
 from monai.data import MetaTensor
 from monai.transforms import MapTransform, Transform
+from monai.utils import convert_to_numpy
 
 from ._sitk import make_like
+
+# MONAI's converter handles MetaTensor, tensors on any device, arrays and nested sequences
+_to_numpy = functools.partial(convert_to_numpy, wrap_sequence=True)
 
 __all__ = ["SLICE_META_KEY", "ExtractSlice", "ExtractSliced", "slice_affine"]
 
@@ -27,13 +31,9 @@ __all__ = ["SLICE_META_KEY", "ExtractSlice", "ExtractSliced", "slice_affine"]
 SLICE_META_KEY = "igg_slice"
 
 
-def _np(x: Any) -> np.ndarray:
-    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
-
-
 def slice_affine(affine: Any, axis: int, index: int) -> np.ndarray:
     """4x4 affine of the slice ``index`` along array ``axis`` (0, 1, 2) of a volume with ``affine`` (4x4)."""
-    aff = np.asarray(_np(affine), dtype=np.float64)
+    aff = np.asarray(_to_numpy(affine), dtype=np.float64)
     if aff.shape != (4, 4):
         raise ValueError(f"affine must be 4x4 for a 3D volume, got shape {aff.shape}.")
     kept = [a for a in range(3) if a != axis]
@@ -72,7 +72,7 @@ class ExtractSlice(Transform):
         Raises:
             ValueError: not a 3D channel-first volume, index out of range, or an empty mask/image.
         """
-        arr = _np(img)
+        arr = _to_numpy(img)
         if arr.ndim != 4:
             raise ValueError(f"img must be a channel-first 3D volume (C, H, W, D), got shape {tuple(arr.shape)}.")
         n = arr.shape[1 + self.axis]
@@ -83,7 +83,7 @@ class ExtractSlice(Transform):
             return k
         if self.index == "center" and mask is None:
             return n // 2
-        weights = np.abs(arr).sum(0) if self.index == "mass" else (_np(mask) > 0).reshape(arr.shape[1:])
+        weights = np.abs(arr).sum(0) if self.index == "mass" else (_to_numpy(mask) > 0).reshape(arr.shape[1:])
         other = tuple(a for a in range(3) if a != self.axis)
         profile = weights.sum(axis=other).astype(np.float64)
         if profile.sum() <= 0:
@@ -92,7 +92,7 @@ class ExtractSlice(Transform):
 
     def extract(self, img: Any, index: int) -> Any:
         """Slice ``img`` ``(C, H, W, D)`` at ``index``; returns ``(C, *S2)`` with a 4x4 slice affine."""
-        arr = _np(img)
+        arr = _to_numpy(img)
         if arr.ndim != 4:
             raise ValueError(f"img must be a channel-first 3D volume (C, H, W, D), got shape {tuple(arr.shape)}.")
         n = arr.shape[1 + self.axis]
@@ -146,9 +146,9 @@ class ExtractSliced(MapTransform):
             raise ValueError(f"ref_key {ref!r} missing from the data (keys: {sorted(map(str, d))}).")
         mask = d.get(self.mask_key) if self.mask_key is not None else None
         index = self.slicer.resolve_index(d[ref], mask)
-        ref_shape = tuple(_np(d[ref]).shape[1:])
+        ref_shape = tuple(_to_numpy(d[ref]).shape[1:])
         for key in present:
-            shape = tuple(_np(d[key]).shape[1:])
+            shape = tuple(_to_numpy(d[key]).shape[1:])
             if shape != ref_shape:
                 raise ValueError(
                     f"key {key!r} has spatial shape {shape} but ref key {ref!r} has {ref_shape}: "
