@@ -3,6 +3,7 @@
 import json
 import math
 import socket
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -48,7 +49,7 @@ def test_text_embedding_helpers():
         TextEmbedding(torch.ones(2, 3, 4), torch.ones(2, 2).bool(), torch.ones(2, 4))
 
 
-def test_precomputed_pt_npz_cache_and_null(tmp_path):
+def test_precomputed_pt_npz_cache_and_null(tmp_path, monkeypatch):
     table = {"cognitively normal": torch.randn(6), "alzheimer": torch.randn(3, 6)}
     torch.save(table, tmp_path / "emb.pt")
     enc = PrecomputedTextEncoder(tmp_path / "emb.pt")
@@ -75,6 +76,19 @@ def test_precomputed_pt_npz_cache_and_null(tmp_path):
     enc2.save_cache()
     again = PrecomputedTextEncoder(tmp_path / "emb.npz", cache_file=tmp_path / "cache.pt")
     assert again.cache_size == 2
+    # a save that dies half-way leaves the previous cache whole (temp file + rename), and no temp file
+    good = (tmp_path / "cache.pt").read_bytes()
+
+    def dying_save(obj, f, *a, **k):
+        Path(f).write_bytes(good[: len(good) // 2])
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", dying_save)
+    with pytest.raises(OSError, match="disk full"):
+        again.save_cache()
+    monkeypatch.undo()
+    assert (tmp_path / "cache.pt").read_bytes() == good
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
     with pytest.raises(ValueError, match="written by encoder"):
         PrecomputedTextEncoder(tmp_path / "emb.pt", cache_file=tmp_path / "cache.pt")
     with pytest.raises(FileNotFoundError):

@@ -218,7 +218,13 @@ class TextEncoder(ABC):
         if target is None:
             raise ValueError("save_cache needs a path: pass path= or construct the encoder with cache_file=.")
         target.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"identifier": self.identifier, "entries": dict(self._cache)}, target)
+        # temp file + rename: a process killed mid-write leaves the previous cache, never a truncated one
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+        try:
+            torch.save({"identifier": self.identifier, "entries": dict(self._cache)}, tmp)
+            os.replace(tmp, target)
+        finally:
+            tmp.unlink(missing_ok=True)
         return target
 
     def clear_cache(self) -> None:
