@@ -32,9 +32,9 @@ import torch
 from sampling import add_pipeline_args, covariates_of, prepare, ssim_fn  # benchmarks/ is on sys.path
 
 from monai_igg.data.dataset import build_text
-from monai_igg.engines.bundle import spearman  # scipy.stats.spearmanr; NaN for a constant input
 from monai_igg.engines.sampler import IGGSampler
 from monai_igg.engines.writers import save_confidence_png, save_gif, save_montage_png, save_samples_nifti
+from monai_igg.evaluation import spearman  # scipy.stats.spearmanr; NaN for a constant input
 from monai_igg.networks.schedulers import build_scheduler
 
 

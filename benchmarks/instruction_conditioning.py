@@ -30,10 +30,11 @@ import torch
 from monai.utils import convert_to_tensor
 
 from monai_igg.data import LongitudinalDataset
-from monai_igg.engines.bundle import build_text_encoder, region_expansion, spearman
+from monai_igg.engines.inference import build_text_encoder
 from monai_igg.engines.sampler import IGGSampler
 from monai_igg.engines.stage1 import load_autoencoder
 from monai_igg.engines.stage2 import load_diffusion
+from monai_igg.evaluation import region_expansion, spearman
 
 SEX = {"F": ("female", "woman"), "M": ("male", "man")}
 DX = {"CN": ("cognitively normal", "healthy control"), "AD": ("Alzheimer's disease", "AD")}

@@ -35,8 +35,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from monai.utils import convert_to_tensor
 
-from monai_igg.engines.bundle import _load_template, build_text_encoder, inference_items
+from monai_igg.engines.inference import InferenceDataset, build_text_encoder, inference_items
 from monai_igg.engines.sampler import IGGSampler
 from monai_igg.engines.stage1 import load_autoencoder
 from monai_igg.engines.stage2 import load_diffusion
@@ -86,7 +87,8 @@ def main(argv: list[str] | None = None) -> dict:
     text_encoder = build_text_encoder(args.text_encoder)
     sampler = IGGSampler(autoencoder, diffusion, text_encoder=text_encoder, progress=False)
     items = inference_items(args.datalist, args.data_list_key)
-    templates = torch.stack([torch.as_tensor(_load_template(i["source"], "brain")) for i in items])
+    loaded = InferenceDataset(items, task="brain")
+    templates = torch.stack([convert_to_tensor(loaded[i]["source"], track_meta=False) for i in range(len(items))])
     texts = [i["text"] for i in items]
     covariates = [i["covariates"] for i in items]
     gen = torch.Generator().manual_seed(args.seed)

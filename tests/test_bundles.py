@@ -427,7 +427,7 @@ def test_glue_helpers(tmp_path):
     region = torch.zeros(2, 1, 4, 4)
     region[:, :, :2] = 1.0
     assert glue.region_expansion(detjac, region).tolist() == [1.0, 2.0]
-    assert glue.rank_zero_first(lambda a, b=0: a + b, 1, b=2) == 3 and glue.get_rank() == 0
+    assert glue.rank_zero_first(lambda a, b=0: a + b, 1, b=2) == 3
     with pytest.raises(PermissionError, match="no write access"):
         f = tmp_path / "f"
         f.write_text("")

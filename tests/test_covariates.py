@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from monai_igg.data.dataset import covariate_names, encode_covariates
-from monai_igg.engines import bundle
+from monai_igg.engines import inference
 from monai_igg.networks import text
 from monai_igg.networks.covariates import (
     DEFAULT_COVARIATES,
@@ -22,7 +22,7 @@ from monai_igg.networks.covariates import (
 def test_keys_per_task_come_from_the_specs():
     assert covariate_keys("brain") == ("interval_years", "age", "sex", "diagnosis")
     assert covariate_keys("plant") == ("interval_hours",)
-    assert bundle._COVARIATE_KEYS == {"brain": covariate_keys("brain"), "plant": covariate_keys("plant")}
+    assert inference._COVARIATE_KEYS == {"brain": covariate_keys("brain"), "plant": covariate_keys("plant")}
     # earlier import path still names the same objects
     assert text.DEFAULT_COVARIATES is DEFAULT_COVARIATES and text.CovariateEmbedding is CovariateEmbedding
     with pytest.raises(ValueError, match="'brain', 'plant'"):

@@ -14,7 +14,7 @@ from monai_igg.data import simulate_brain_cohort
 from monai_igg.data.datalist import load_longitudinal_datalist
 from monai_igg.data.io import load_field, load_image
 from monai_igg.data.simulate import ground_truth_response, progression_velocity
-from monai_igg.engines.bundle import evaluate_dose_response, report_summary
+from monai_igg.evaluation import evaluate_dose_response, report_summary
 
 S = (8, 8)
 

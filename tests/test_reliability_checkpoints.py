@@ -14,13 +14,14 @@ from pathlib import Path
 import pytest
 import torch
 
-from monai_igg.engines.bundle import evaluate_igg, export_autoencoder, inference_items, last_checkpoint
+from monai_igg.engines.bundle import export_autoencoder, last_checkpoint
 from monai_igg.engines.checkpoint import (
     AtomicCheckpointSaver,
     atomic_torch_save,
     find_latest_checkpoint,
     load_checkpoint_file,
 )
+from monai_igg.engines.inference import inference_items
 from monai_igg.engines.stage1 import latest_checkpoint, load_autoencoder
 from monai_igg.engines.stage2 import (
     LatentDataset,
@@ -29,6 +30,7 @@ from monai_igg.engines.stage2 import (
     find_last_checkpoint,
     load_diffusion,
 )
+from monai_igg.evaluation import evaluate_igg
 from monai_igg.geodesic import FluidMetric
 from monai_igg.networks.autoencoder import NeurEPDiffAutoencoder
 from monai_igg.networks.diffusion import LatentGeodesicDiffusion

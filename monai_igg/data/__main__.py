@@ -18,8 +18,8 @@ import codecs
 import json
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 from .io import DataLoadError
 
@@ -239,7 +239,7 @@ def _run(args) -> str:
     raise ValueError(f"unknown command {args.command!r}")  # argparse prevents this
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line.
 
     Args:

@@ -33,10 +33,12 @@ import math
 import os
 import shutil
 import uuid
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, Iterator, List, Mapping, Optional, Sequence, Union
+from typing import Any, Callable
 
 import numpy as np
+from monai.config import PathLike
 
 from .io import describe_entry
 
@@ -63,11 +65,10 @@ __all__ = [
     "staged_folder",
 ]
 
-PathLike = Union[str, os.PathLike]
 SPLITS = ("training", "validation", "test")
 DEFAULT_DIAGNOSES = ("CN", "MCI", "AD")
 # Case-insensitive spellings met in ADNI / OASIS-3 style tables, mapped onto the default vocabulary.
-DEFAULT_DIAGNOSIS_ALIASES: Dict[str, str] = {
+DEFAULT_DIAGNOSIS_ALIASES: dict[str, str] = {
     "cn": "CN",
     "nc": "CN",
     "hc": "CN",
@@ -120,7 +121,7 @@ def normalise_sex(value: Any, where: str = "") -> str:
 def normalise_diagnosis(
     value: Any,
     labels: Sequence[str] = DEFAULT_DIAGNOSES,
-    aliases: Optional[Mapping[str, str]] = None,
+    aliases: Mapping[str, str] | None = None,
     where: str = "",
 ) -> str:
     """Return the vocabulary label for ``value`` (exact label, or a case-insensitive alias).
@@ -237,14 +238,14 @@ def check_split_fractions(fractions: Any, name: str = "fractions") -> tuple:
 
 def validate_entry(
     entry: Mapping[str, Any],
-    index: Optional[int] = None,
+    index: int | None = None,
     task: str = "brain",
-    base_dir: Optional[PathLike] = None,
+    base_dir: PathLike | None = None,
     diagnosis_labels: Sequence[str] = DEFAULT_DIAGNOSES,
-    diagnosis_aliases: Optional[Mapping[str, str]] = None,
+    diagnosis_aliases: Mapping[str, str] | None = None,
     check_files: bool = True,
     source: str = "datalist",
-) -> Dict[str, Any]:
+) -> dict[str, Any]:
     """Check one datalist entry and return a normalised copy (absolute paths, numbers as floats).
 
     Args:
@@ -329,7 +330,7 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def _non_finite(value: Any, where: str) -> Optional[str]:
+def _non_finite(value: Any, where: str) -> str | None:
     """The location of the first NaN / inf inside ``value`` (nested lists / dicts), or None."""
     if isinstance(value, (float, np.floating)) and not math.isfinite(float(value)):
         return where
@@ -378,7 +379,7 @@ def write_text_atomic(path: PathLike, text: str) -> Path:
     return path
 
 
-def file_sizes(folder: PathLike) -> Dict[str, int]:
+def file_sizes(folder: PathLike) -> dict[str, int]:
     """``relative path -> size in bytes`` of every file under ``folder`` (the manifest of a generated set)."""
     folder = Path(folder)
     return {p.relative_to(folder).as_posix(): p.stat().st_size for p in sorted(folder.rglob("*")) if p.is_file()}
@@ -407,7 +408,7 @@ def manifest_matches(folder: PathLike, sizes: Any, referenced: Sequence[str] = (
     return True
 
 
-def _foreign_names(folder: Path, owned: Callable[[str], bool]) -> List[str]:
+def _foreign_names(folder: Path, owned: Callable[[str], bool]) -> list[str]:
     return sorted(n for n in os.listdir(folder) if not owned(n))
 
 
@@ -506,7 +507,7 @@ def write_datalist(
     training: Iterable[Mapping[str, Any]],
     validation: Iterable[Mapping[str, Any]] = (),
     test: Iterable[Mapping[str, Any]] = (),
-    metadata: Optional[Mapping[str, Any]] = None,
+    metadata: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write a datalist JSON whose paths are relative to the datalist's own folder (MONAI's convention).
 
@@ -529,7 +530,7 @@ def write_datalist(
     """
     path = Path(path)
     root = path.parent
-    doc: Dict[str, Any] = {}
+    doc: dict[str, Any] = {}
     for k, v in (metadata or {}).items():
         if k in SPLITS:
             raise ValueError(f"`metadata` must not contain the split key {k!r}.")
@@ -551,9 +552,9 @@ class _DuplicateKey(ValueError):
     pass
 
 
-def _unique_keys(pairs: List[tuple]) -> Dict[str, Any]:
+def _unique_keys(pairs: list[tuple]) -> dict[str, Any]:
     # ``json`` keeps the last of repeated keys silently; in a datalist that hides an edit gone wrong
-    seen: Dict[str, Any] = {}
+    seen: dict[str, Any] = {}
     for k, v in pairs:
         if k in seen:
             raise _DuplicateKey(f"key {k!r} appears twice in one object (the first value would be dropped).")
@@ -564,12 +565,12 @@ def _unique_keys(pairs: List[tuple]) -> Dict[str, Any]:
 def load_longitudinal_datalist(
     path: PathLike,
     data_list_key: str = "training",
-    task: Optional[str] = None,
-    diagnosis_labels: Optional[Sequence[str]] = None,
-    diagnosis_aliases: Optional[Mapping[str, str]] = None,
-    base_dir: Optional[PathLike] = None,
+    task: str | None = None,
+    diagnosis_labels: Sequence[str] | None = None,
+    diagnosis_aliases: Mapping[str, str] | None = None,
+    base_dir: PathLike | None = None,
     check_files: bool = True,
-) -> List[Dict[str, Any]]:
+) -> list[dict[str, Any]]:
     """Read and validate one list of a longitudinal datalist.
 
     Args:
@@ -635,8 +636,8 @@ def split_subjects(
     fractions: Sequence[float] = (0.8, 0.1, 0.1),
     seed: int = 0,
     subject_key: str = "subject",
-    stratify_key: Optional[str] = None,
-) -> Dict[str, List[Dict[str, Any]]]:
+    stratify_key: str | None = None,
+) -> dict[str, list[dict[str, Any]]]:
     """Deterministic subject-level split: every entry of a subject goes to the same split.
 
     Subjects are sorted, shuffled with ``numpy.random.default_rng(seed)`` and cut by ``fractions``
@@ -660,8 +661,8 @@ def split_subjects(
     fr = [float(f) for f in fractions]
     if len(fr) != 3 or any(f < 0 for f in fr) or not math.isclose(sum(fr), 1.0, abs_tol=1e-6):
         raise ValueError(f"`fractions` must be 3 non-negative numbers summing to 1, got {tuple(fractions)}.")
-    groups: Dict[str, List[str]] = {}
-    first: Dict[str, Any] = {}
+    groups: dict[str, list[str]] = {}
+    first: dict[str, Any] = {}
     for i, e in enumerate(entries):
         if subject_key not in e:
             raise ValueError(f"{describe_entry(i)} has no {subject_key!r} key.")
@@ -671,7 +672,7 @@ def split_subjects(
     for s, g in first.items():
         groups.setdefault(str(g), []).append(s)
     rng = np.random.default_rng(seed)
-    assign: Dict[str, str] = {}
+    assign: dict[str, str] = {}
     for g in sorted(groups):
         subjects = sorted(groups[g])
         order = [subjects[i] for i in rng.permutation(len(subjects))]
@@ -682,7 +683,7 @@ def split_subjects(
             n_test = n - n_val
         for j, s in enumerate(order):
             assign[s] = "validation" if j < n_val else "test" if j < n_val + n_test else "training"
-    out: Dict[str, List[Dict[str, Any]]] = {k: [] for k in SPLITS}
+    out: dict[str, list[dict[str, Any]]] = {k: [] for k in SPLITS}
     for e in entries:
         out[assign[str(e[subject_key])]].append(dict(e))
     return out

@@ -31,11 +31,13 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Union
+from typing import Any, Callable
 
 import numpy as np
 import torch
+from monai.config import PathLike
 from monai.data import CacheDataset, MetaTensor, PersistentDataset
 from monai.transforms import Compose, MapTransform
 
@@ -53,8 +55,6 @@ __all__ = [
     "LongitudinalDataset",
     "PersistentLongitudinalDataset",
 ]
-
-PathLike = Union[str, os.PathLike]
 
 
 def _task_specs(task: str, diagnosis_labels: Sequence[str] | None, covariates: Any = None) -> list:
@@ -134,7 +134,7 @@ def build_text(entry: Mapping[str, Any], task: str = "brain", templates: Any = N
     return BuildInstruction(task, templates)(entry)
 
 
-def _unwrap(err: BaseException) -> Optional[BaseException]:
+def _unwrap(err: BaseException) -> BaseException | None:
     """The first loading error in an exception chain (MONAI wraps transform errors in RuntimeError)."""
     seen = err
     while seen is not None:
@@ -190,7 +190,7 @@ class LoadLongitudinald(MapTransform):
     def _where(self, d: Mapping[str, Any], key: str) -> str:
         return describe_entry(d.get("entry_index"), d.get("subject"), key)
 
-    def _load_plant_pair(self, d: Dict[str, Any]) -> None:
+    def _load_plant_pair(self, d: dict[str, Any]) -> None:
         from .komatsuna import series_palette
 
         paths = [d[k] for k in self.keys]
@@ -212,7 +212,7 @@ class LoadLongitudinald(MapTransform):
             d[k] = img
             d[f"{k}_label"] = MetaTensor(torch.from_numpy(labels)[None])
 
-    def __call__(self, data: Mapping[str, Any]) -> Dict[str, Any]:
+    def __call__(self, data: Mapping[str, Any]) -> dict[str, Any]:
         d = dict(data)
         if self.task == "plant":
             self._load_plant_pair(d)
@@ -316,14 +316,14 @@ class LongitudinalDataset(_LongitudinalMixin, CacheDataset):
 
     def __init__(
         self,
-        data: Union[PathLike, Sequence[Mapping[str, Any]]],
+        data: PathLike | Sequence[Mapping[str, Any]],
         data_list_key: str = "training",
-        transform: Optional[Union[Callable, Sequence[Callable]]] = None,
-        task: Optional[str] = None,
-        diagnosis_labels: Optional[Sequence[str]] = None,
+        transform: Callable | Sequence[Callable] | None = None,
+        task: str | None = None,
+        diagnosis_labels: Sequence[str] | None = None,
         check_files: bool = True,
         cache_rate: float = 1.0,
-        num_workers: Optional[int] = 0,
+        num_workers: int | None = 0,
         nan_policy: str = "error",
         nan_value: float = 0.0,
         load_ground_truth: bool = True,
@@ -377,12 +377,12 @@ class PersistentLongitudinalDataset(_LongitudinalMixin, PersistentDataset):
 
     def __init__(
         self,
-        data: Union[PathLike, Sequence[Mapping[str, Any]]],
-        cache_dir: Optional[PathLike],
+        data: PathLike | Sequence[Mapping[str, Any]],
+        cache_dir: PathLike | None,
         data_list_key: str = "training",
-        transform: Optional[Union[Callable, Sequence[Callable]]] = None,
-        task: Optional[str] = None,
-        diagnosis_labels: Optional[Sequence[str]] = None,
+        transform: Callable | Sequence[Callable] | None = None,
+        task: str | None = None,
+        diagnosis_labels: Sequence[str] | None = None,
         check_files: bool = True,
         nan_policy: str = "error",
         nan_value: float = 0.0,

@@ -13,13 +13,13 @@ a field is ``(D, *S)`` and a geodesic ``(T+1, D, *S)``.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any
 
 import nibabel as nib
 import numpy as np
 import torch
+from monai.config import PathLike
 from monai.data import MetaTensor
 
 __all__ = [
@@ -32,7 +32,6 @@ __all__ = [
     "load_field",
 ]
 
-PathLike = Union[str, os.PathLike]
 NAN_POLICIES = ("error", "replace")
 _NIFTI_VECTOR_INTENT = 1007
 
@@ -41,7 +40,7 @@ class DataLoadError(ValueError):
     """An image or field could not be loaded; the message names the file and the datalist entry."""
 
 
-def describe_entry(index: Optional[int] = None, subject: Any = None, key: Optional[str] = None) -> str:
+def describe_entry(index: int | None = None, subject: Any = None, key: str | None = None) -> str:
     """Human-readable location of a datalist entry, e.g. ``"entry 3 (subject 'OAS30001', key 'target')"``."""
     parts = []
     if index is not None:
@@ -56,11 +55,11 @@ def describe_entry(index: Optional[int] = None, subject: Any = None, key: Option
     return " ".join(parts) if parts else "datalist entry"
 
 
-def _where(where: Optional[str]) -> str:
+def _where(where: str | None) -> str:
     return f" [{where}]" if where else ""
 
 
-def _check_finite(x: torch.Tensor, path: PathLike, where: Optional[str], nan_policy: str, nan_value: float):
+def _check_finite(x: torch.Tensor, path: PathLike, where: str | None, nan_policy: str, nan_value: float):
     if nan_policy not in NAN_POLICIES:
         raise ValueError(f"`nan_policy` must be one of {NAN_POLICIES}, got {nan_policy!r}.")
     if not x.is_floating_point():
@@ -81,7 +80,7 @@ def _check_finite(x: torch.Tensor, path: PathLike, where: Optional[str], nan_pol
 
 def load_image(
     path: PathLike,
-    where: Optional[str] = None,
+    where: str | None = None,
     nan_policy: str = "error",
     nan_value: float = 0.0,
     dtype: torch.dtype = torch.float32,
@@ -130,9 +129,9 @@ def load_image(
 
 
 def save_image(
-    image: Union[torch.Tensor, np.ndarray],
+    image: torch.Tensor | np.ndarray,
     path: PathLike,
-    affine: Optional[Union[torch.Tensor, np.ndarray]] = None,
+    affine: torch.Tensor | np.ndarray | None = None,
     dtype: Any = np.float32,
 ) -> Path:
     """Write a channel-first image ``(C, *S)`` (C == 1) or a plain ``(*S)`` array as NIfTI.
@@ -168,10 +167,10 @@ def save_image(
 
 
 def save_field(
-    field: Union[torch.Tensor, np.ndarray],
+    field: torch.Tensor | np.ndarray,
     path: PathLike,
-    affine: Optional[Union[torch.Tensor, np.ndarray]] = None,
-    geodesic: Optional[bool] = None,
+    affine: torch.Tensor | np.ndarray | None = None,
+    geodesic: bool | None = None,
 ) -> Path:
     """Write a vector field ``(D, *S)`` or a geodesic ``(T+1, D, *S)`` as a NIfTI vector image (float32).
 
@@ -216,7 +215,7 @@ def save_field(
 
 
 def load_field(
-    path: PathLike, where: Optional[str] = None, squeeze_time: bool = False, dtype: torch.dtype = torch.float32
+    path: PathLike, where: str | None = None, squeeze_time: bool = False, dtype: torch.dtype = torch.float32
 ) -> torch.Tensor:
     """Read a field written by :func:`save_field`.
 

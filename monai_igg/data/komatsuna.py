@@ -24,12 +24,13 @@ The procedural plants of :mod:`monai_igg.data.plants` are written with the same 
 
 from __future__ import annotations
 
-import os
 import re
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable
 
 import numpy as np
+from monai.config import PathLike
 
 from .datalist import check_real
 from .io import DataLoadError
@@ -45,9 +46,8 @@ __all__ = [
     "komatsuna_pairs",
 ]
 
-PathLike = Union[str, os.PathLike]
 KOMATSUNA_PATTERN = re.compile(r"^label_(\d{2})_(\d{2})_(\d{3})_(\d{2})\.png$")
-RGB = Tuple[int, int, int]
+RGB = tuple[int, int, int]
 
 
 def komatsuna_name(view: int, plant: int, day: int, step: int) -> str:
@@ -62,8 +62,8 @@ def parse_komatsuna_name(
     path: PathLike,
     hours_per_day: float = 24.0,
     hours_per_step: float = 4.0,
-    time_fn: Optional[Callable[[int, int, int, int], float]] = None,
-) -> Dict[str, Any]:
+    time_fn: Callable[[int, int, int, int], float] | None = None,
+) -> dict[str, Any]:
     """Parse ``label_AA_BB_CCC_DD.png``.
 
     Args:
@@ -110,7 +110,7 @@ def _rgb_of(code: int) -> RGB:
     return (int(code >> 16) & 255, int(code >> 8) & 255, int(code) & 255)
 
 
-def decode_label_png(path: PathLike, palette: Optional[Mapping[RGB, int]] = None) -> Tuple[np.ndarray, Dict[int, RGB]]:
+def decode_label_png(path: PathLike, palette: Mapping[RGB, int] | None = None) -> tuple[np.ndarray, dict[int, RGB]]:
     """Decode an RGB-coded label PNG into an integer label map.
 
     Args:
@@ -174,7 +174,7 @@ def encode_label_png(labels: np.ndarray, colours: Mapping[int, RGB], path: PathL
     return path
 
 
-def series_palette(paths: Sequence[PathLike]) -> Dict[RGB, int]:
+def series_palette(paths: Sequence[PathLike]) -> dict[RGB, int]:
     """One palette for a time series: the union of all non-black colours, numbered 1.. in code order."""
     codes = set()
     for p in paths:
@@ -187,8 +187,8 @@ def scan_komatsuna(
     root: PathLike,
     hours_per_day: float = 24.0,
     hours_per_step: float = 4.0,
-    time_fn: Optional[Callable[[int, int, int, int], float]] = None,
-) -> Dict[str, List[Dict[str, Any]]]:
+    time_fn: Callable[[int, int, int, int], float] | None = None,
+) -> dict[str, list[dict[str, Any]]]:
     """List the label maps under ``root/multi_label`` (or ``root`` itself), grouped by series ``"AA_BB"``.
 
     Returns:
@@ -202,7 +202,7 @@ def scan_komatsuna(
     folder = root / "multi_label" if (root / "multi_label").is_dir() else root
     if not folder.is_dir():
         raise FileNotFoundError(f"Komatsuna folder '{folder}' does not exist.")
-    series: Dict[str, List[Dict[str, Any]]] = {}
+    series: dict[str, list[dict[str, Any]]] = {}
     for p in sorted(folder.iterdir()):
         if not KOMATSUNA_PATTERN.match(p.name):
             continue
@@ -222,11 +222,11 @@ def scan_komatsuna(
 def komatsuna_pairs(
     root: PathLike,
     pairing: str = "first",
-    max_interval_hours: Optional[float] = None,
+    max_interval_hours: float | None = None,
     hours_per_day: float = 24.0,
     hours_per_step: float = 4.0,
-    time_fn: Optional[Callable[[int, int, int, int], float]] = None,
-) -> List[Dict[str, Any]]:
+    time_fn: Callable[[int, int, int, int], float] | None = None,
+) -> list[dict[str, Any]]:
     """(frame, later frame, hours) pairs for a plant datalist.
 
     Args:

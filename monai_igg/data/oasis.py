@@ -34,10 +34,12 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 import re
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Union
+from typing import Any
+
+from monai.config import PathLike
 
 from .datalist import (
     DEFAULT_DIAGNOSES,
@@ -51,10 +53,9 @@ from .datalist import (
 
 __all__ = ["OASIS_COLUMN_ALIASES", "read_sessions_csv", "pair_sessions", "oasis_datalist"]
 
-PathLike = Union[str, os.PathLike]
 DAYS_PER_YEAR = 365.25
 
-OASIS_COLUMN_ALIASES: Dict[str, Sequence[str]] = {
+OASIS_COLUMN_ALIASES: dict[str, Sequence[str]] = {
     "subject": ("subject", "subject_id", "subjectid", "oasisid", "oasis_id", "ptid", "participant_id"),
     "session": ("session", "session_label", "session_id", "label", "mr id", "mr_id", "mrid", "mr_session"),
     "days": ("days", "days_since_entry", "days_to_visit", "days_since_baseline", "visit_days", "day"),
@@ -78,7 +79,7 @@ def _resolve_columns(
     aliases: Mapping[str, Sequence[str]],
     preferred: Mapping[str, Sequence[str]],
     where: str,
-) -> Dict[str, str]:
+) -> dict[str, str]:
     """Map each role to its header column; two columns that could fill one role are an error.
 
     A caller's own spellings (``preferred``) win over the defaults, so an ambiguous table can be read by
@@ -141,7 +142,7 @@ def _read_table(csv_path: Path, encoding: str) -> tuple:
         raise ValueError(f"'{csv_path}' has no header row: every line is blank.")
     (_, header), rows = records[0], records[1:]
     header = [h.strip() for h in header]
-    seen: Dict[str, int] = {}
+    seen: dict[str, int] = {}
     for i, h in enumerate(header):
         if h and h in seen:
             raise ValueError(
@@ -158,7 +159,7 @@ def _read_table(csv_path: Path, encoding: str) -> tuple:
     return header, rows
 
 
-def _finite(value: str, where: str, column: str, minimum: Optional[float] = None) -> float:
+def _finite(value: str, where: str, column: str, minimum: float | None = None) -> float:
     try:
         x = float(value)
     except ValueError:
@@ -172,12 +173,12 @@ def _finite(value: str, where: str, column: str, minimum: Optional[float] = None
 
 def read_sessions_csv(
     csv_path: PathLike,
-    column_aliases: Optional[Mapping[str, Sequence[str]]] = None,
-    sex_map: Optional[Mapping[str, str]] = None,
+    column_aliases: Mapping[str, Sequence[str]] | None = None,
+    sex_map: Mapping[str, str] | None = None,
     diagnosis_labels: Sequence[str] = DEFAULT_DIAGNOSES,
-    diagnosis_aliases: Optional[Mapping[str, str]] = None,
+    diagnosis_aliases: Mapping[str, str] | None = None,
     encoding: str = "utf-8-sig",
-) -> List[Dict[str, Any]]:
+) -> list[dict[str, Any]]:
     """Read a sessions table into normalised rows.
 
     Args:
@@ -228,7 +229,7 @@ def read_sessions_csv(
     dx_aliases.update(diagnosis_aliases or {})
     dx_aliases = {k: v for k, v in dx_aliases.items() if v in diagnosis_labels}
     rows = []
-    first_line: Dict[tuple, int] = {}
+    first_line: dict[tuple, int] = {}
     for line, fields in records:
         where = f"'{csv_path}' line {line}"
 
@@ -277,7 +278,7 @@ def read_sessions_csv(
     return rows
 
 
-def pair_sessions(rows: Sequence[Mapping[str, Any]]) -> List[Dict[str, Any]]:
+def pair_sessions(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """Pair each subject's baseline (earliest ``days``) with each of its later sessions.
 
     Args:
@@ -287,7 +288,7 @@ def pair_sessions(rows: Sequence[Mapping[str, Any]]) -> List[Dict[str, Any]]:
         entries ``{source, target, subject, session_source, session_target, age, sex, diagnosis,
         target_diagnosis, interval_days, interval_years}``, ordered by subject then interval.
     """
-    by_subject: Dict[str, List[Mapping[str, Any]]] = {}
+    by_subject: dict[str, list[Mapping[str, Any]]] = {}
     for r in rows:
         by_subject.setdefault(str(r["subject"]), []).append(r)
     entries = []
@@ -323,12 +324,12 @@ def oasis_datalist(
     fractions: Sequence[float] = (0.8, 0.1, 0.1),
     seed: int = 0,
     check_files: bool = True,
-    column_aliases: Optional[Mapping[str, Sequence[str]]] = None,
-    sex_map: Optional[Mapping[str, str]] = None,
+    column_aliases: Mapping[str, Sequence[str]] | None = None,
+    sex_map: Mapping[str, str] | None = None,
     diagnosis_labels: Sequence[str] = DEFAULT_DIAGNOSES,
-    diagnosis_aliases: Optional[Mapping[str, str]] = None,
+    diagnosis_aliases: Mapping[str, str] | None = None,
     encoding: str = "utf-8-sig",
-) -> Dict[str, List[Dict[str, Any]]]:
+) -> dict[str, list[dict[str, Any]]]:
     """Convert a sessions table into a longitudinal datalist JSON (subject-level split).
 
     Args:

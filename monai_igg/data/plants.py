@@ -29,12 +29,13 @@ import colorsys
 import hashlib
 import json
 import math
-import os
 import re
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any
 
 import numpy as np
+from monai.config import PathLike
 
 from .datalist import (
     check_int,
@@ -52,11 +53,10 @@ from .komatsuna import encode_label_png, komatsuna_name
 
 __all__ = ["leaf_colours", "render_rosette", "simulate_plant_growth"]
 
-PathLike = Union[str, os.PathLike]
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 
 
-def leaf_colours(num_leaves: int) -> Dict[int, Tuple[int, int, int]]:
+def leaf_colours(num_leaves: int) -> dict[int, tuple[int, int, int]]:
     """Distinct, saturated, never-black RGB colours for labels 1..num_leaves (golden-ratio hue steps)."""
     out = {}
     for k in range(num_leaves):
@@ -71,7 +71,7 @@ def leaf_colours(num_leaves: int) -> Dict[int, Tuple[int, int, int]]:
 
 def _leaf_mask(
     size: int,
-    center: Tuple[float, float],
+    center: tuple[float, float],
     angle: float,
     length: float,
     width_ratio: float,
@@ -102,11 +102,11 @@ def render_rosette(
     size: int,
     lengths: Sequence[float],
     angles: Sequence[float],
-    center: Tuple[float, float],
+    center: tuple[float, float],
     width_ratio: float = 0.55,
     petiole_fraction: float = 0.3,
     supersample: int = 2,
-) -> Tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray]:
     """Label map of one rosette.
 
     Args:
@@ -130,7 +130,7 @@ def render_rosette(
     return labels, sil
 
 
-def _params_hash(params: Dict[str, Any]) -> str:
+def _params_hash(params: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()
 
 
@@ -141,16 +141,16 @@ def simulate_plant_growth(
     num_days: int = 3,
     steps_per_day: int = 6,
     hours_per_step: float = 4.0,
-    num_leaves: Tuple[int, int] = (6, 9),
+    num_leaves: tuple[int, int] = (6, 9),
     plastochron_hours: float = 14.0,
     growth_tau_hours: float = 10.0,
-    min_length: Optional[float] = None,
-    max_length: Optional[float] = None,
+    min_length: float | None = None,
+    max_length: float | None = None,
     min_visible_pixels: int = 2,
     seed: int = 0,
     fractions: Sequence[float] = (1.0, 0.0, 0.0),
     overwrite: bool = False,
-) -> Dict[str, Any]:
+) -> dict[str, Any]:
     """Write a procedural plant-growth set in the Komatsuna layout, with ground truth and a datalist.
 
     Args:
@@ -231,7 +231,7 @@ def simulate_plant_growth(
     return gt
 
 
-def _existing_set(out: Path, phash: str) -> Optional[Dict[str, Any]]:
+def _existing_set(out: Path, phash: str) -> dict[str, Any] | None:
     """The cached ground truth if it has the same parameter hash and every file of its manifest is intact."""
     gt_path, dl_path = out / "ground_truth.json", out / "datalist.json"
     if not (gt_path.is_file() and dl_path.is_file()):
@@ -255,7 +255,7 @@ def _plants_owned(name: str) -> bool:
     return _PLANTS_NAME.match(name) is not None
 
 
-def _write_plants(out: Path, params: Dict[str, Any], phash: str) -> Dict[str, Any]:
+def _write_plants(out: Path, params: dict[str, Any], phash: str) -> dict[str, Any]:
     """Draw the plant set of the validated ``params`` into the (staging) folder ``out``."""
     num_plants, size, num_days = params["num_plants"], params["size"], params["num_days"]
     steps_per_day, hours_per_step = params["steps_per_day"], params["hours_per_step"]
@@ -360,7 +360,7 @@ def _write_plants(out: Path, params: Dict[str, Any], phash: str) -> Dict[str, An
     return gt
 
 
-def _summary(gt: Dict[str, Any]) -> List[str]:
+def _summary(gt: dict[str, Any]) -> list[str]:
     lines = []
     for p in gt["plants"]:
         a0, a1 = p["frames"][0]["plant_area"], p["frames"][-1]["plant_area"]

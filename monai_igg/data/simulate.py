@@ -47,13 +47,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import re
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Sequence, Union
+from typing import Any
 
 import numpy as np
 import torch
+from monai.config import PathLike
 
 from .datalist import (
     DEFAULT_DIAGNOSES,
@@ -81,7 +82,6 @@ __all__ = [
     "demo_pair",
 ]
 
-PathLike = Union[str, os.PathLike]
 GENERATOR_VERSION = "monai_igg.data.simulate/2"  # 2: writes the progression directions
 DEFAULT_VENTRICLE_RATE_MM = {"CN": 0.4, "MCI": 0.8, "AD": 1.5}
 DEFAULT_CORTEX_RATE_MM = {"CN": 0.2, "MCI": 0.4, "AD": 0.75}
@@ -131,7 +131,7 @@ def _unit(v: torch.Tensor) -> torch.Tensor:
 
 def progression_directions(
     ventricles: torch.Tensor, gm: torch.Tensor, mask: torch.Tensor, metric, sigma: float = 1.0
-) -> Dict[str, torch.Tensor]:
+) -> dict[str, torch.Tensor]:
     """Unit-speed velocities of ventricle expansion and cortical atrophy (``v = K m``, max speed 1).
 
     Args:
@@ -226,7 +226,7 @@ _COHORT_PATH_KEYS = (
 )
 
 
-def _existing_cohort(datalist: Path, phash: str) -> Optional[Dict[str, Any]]:
+def _existing_cohort(datalist: Path, phash: str) -> dict[str, Any] | None:
     """The cached cohort's datalist if it was made with the same parameters and its files are intact.
 
     The hash alone is not enough: the datalist must also carry the manifest (``file_sizes``) written with
@@ -259,16 +259,16 @@ def _existing_cohort(datalist: Path, phash: str) -> Optional[Dict[str, Any]]:
 def simulate_brain_cohort(
     out_dir: PathLike,
     spatial_dims: int = 2,
-    size: Union[int, Sequence[int]] = 64,
+    size: int | Sequence[int] = 64,
     num_subjects: int = 8,
     seed: int = 0,
     num_followups: Sequence[int] = (1, 3),
     interval_range: Sequence[float] = (0.5, 1.5),
     age_range: Sequence[float] = (60.0, 85.0),
     diagnosis_labels: Sequence[str] = DEFAULT_DIAGNOSES,
-    diagnosis_probs: Optional[Sequence[float]] = (0.4, 0.35, 0.25),
-    ventricle_rate_mm: Optional[Mapping[str, float]] = None,
-    cortex_rate_mm: Optional[Mapping[str, float]] = None,
+    diagnosis_probs: Sequence[float] | None = (0.4, 0.35, 0.25),
+    ventricle_rate_mm: Mapping[str, float] | None = None,
+    cortex_rate_mm: Mapping[str, float] | None = None,
     random_rate_mm: float = 0.15,
     random_in_brain: bool = True,
     age_effect: float = 0.02,
@@ -654,7 +654,7 @@ def ground_truth_response(
 
 def demo_pair(
     spatial_dims: int = 2,
-    size: Union[int, Sequence[int]] = 64,
+    size: int | Sequence[int] = 64,
     seed: int = 0,
     max_displacement: float = 3.0,
     ventricle_weight: float = 0.6,
@@ -665,7 +665,7 @@ def demo_pair(
     power: float = 3.0,
     num_steps: int = 10,
     method: str = "rk4",
-) -> Dict[str, Any]:
+) -> dict[str, Any]:
     """The built-in demo pair: the template and the template deformed along a known geodesic.
 
     The initial velocity mixes ventricle expansion, cortical atrophy and a random smooth field

@@ -17,8 +17,8 @@ to the new voxel grid.
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Dict, Optional, Sequence, Union
 
 import nibabel as nib
 import numpy as np
@@ -108,11 +108,11 @@ def resize_to(image: MetaTensor, spatial_size: Sequence[int], binary: bool = Fal
 
 def load_template(
     spatial_dims: int = 2,
-    size: Optional[Union[int, Sequence[int]]] = None,
+    size: int | Sequence[int] | None = None,
     keys: Sequence[str] = ("image", "mask", "ventricles", "gm"),
     dtype: torch.dtype = torch.float32,
-    device: Optional[Union[str, torch.device]] = None,
-) -> Dict[str, MetaTensor]:
+    device: str | torch.device | None = None,
+) -> dict[str, MetaTensor]:
     """Load the embedded MNI template and its maps, resized to ``size``.
 
     Args:

@@ -30,8 +30,9 @@ import logging
 import math
 import operator
 import os
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Optional, Sequence, Union
+from typing import Any, Callable
 
 import torch
 from ignite.engine import Engine, Events
@@ -91,7 +92,7 @@ class Stage1Schedule:
         ValueError: unknown stage names, negative epochs, or no epochs at all.
     """
 
-    def __init__(self, stages: Union[Sequence[Sequence[Any]], Mapping[str, int]]) -> None:
+    def __init__(self, stages: Sequence[Sequence[Any]] | Mapping[str, int]) -> None:
         items = list(stages.items()) if isinstance(stages, Mapping) else [tuple(s) for s in stages]
         parsed = []
         for item in items:
@@ -226,24 +227,24 @@ class Stage1Trainer(SupervisedTrainer):
 
     def __init__(
         self,
-        device: Union[str, torch.device],
+        device: str | torch.device,
         train_data_loader: Iterable,
         network: torch.nn.Module,
         optimizer: torch.optim.Optimizer,
         loss_function: Stage1Loss,
-        schedule: Union[Stage1Schedule, Sequence, Mapping],
+        schedule: Stage1Schedule | Sequence | Mapping,
         shooting_method: str = "rk4",
         joint_registration: str = "numerical",
-        prepare_batch: Optional[Callable] = None,
+        prepare_batch: Callable | None = None,
         identity_fraction: float = 0.0,
-        epoch_length: Optional[int] = None,
+        epoch_length: int | None = None,
         non_blocking: bool = False,
-        train_handlers: Optional[Sequence] = None,
-        key_train_metric: Optional[dict] = None,
-        additional_metrics: Optional[dict] = None,
-        event_names: Optional[list] = None,
-        event_to_attr: Optional[dict] = None,
-        to_kwargs: Optional[dict] = None,
+        train_handlers: Sequence | None = None,
+        key_train_metric: dict | None = None,
+        additional_metrics: dict | None = None,
+        event_names: list | None = None,
+        event_to_attr: dict | None = None,
+        to_kwargs: dict | None = None,
     ) -> None:
         if not isinstance(loss_function, Stage1Loss):
             raise ValueError(f"loss_function must be a Stage1Loss, got {type(loss_function).__name__}.")
@@ -332,16 +333,16 @@ class Stage1Evaluator(SupervisedEvaluator):
 
     def __init__(
         self,
-        device: Union[str, torch.device],
+        device: str | torch.device,
         val_data_loader: Iterable,
         network: torch.nn.Module,
         shooting_method: str = "rk4",
-        prepare_batch: Optional[Callable] = None,
-        key_val_metric: Optional[dict] = None,
-        additional_metrics: Optional[dict] = None,
+        prepare_batch: Callable | None = None,
+        key_val_metric: dict | None = None,
+        additional_metrics: dict | None = None,
         metric_cmp_fn: Callable = operator.gt,
-        val_handlers: Optional[Sequence] = None,
-        epoch_length: Optional[int] = None,
+        val_handlers: Sequence | None = None,
+        epoch_length: int | None = None,
         non_blocking: bool = False,
     ) -> None:
         _unwrap(network)
@@ -430,13 +431,13 @@ def stage1_validation_metrics(spatial_dims: int, data_range: float = 1.0, ssim_w
 def build_stage1_evaluator(
     network: torch.nn.Module,
     val_loader: Iterable,
-    device: Union[str, torch.device] = "cpu",
+    device: str | torch.device = "cpu",
     shooting_method: str = "rk4",
     data_range: float = 1.0,
     ssim_win_size: int = 7,
     source_key: str = "source",
     target_key: str = "target",
-    val_handlers: Optional[Sequence] = None,
+    val_handlers: Sequence | None = None,
 ) -> Stage1Evaluator:
     """A :class:`Stage1Evaluator` with the metrics of :func:`stage1_validation_metrics`.
 
@@ -457,7 +458,7 @@ def build_stage1_evaluator(
     )
 
 
-def latest_checkpoint(checkpoint_dir: Union[str, os.PathLike]) -> Optional[Path]:
+def latest_checkpoint(checkpoint_dir: str | os.PathLike) -> Path | None:
     """Newest checkpoint in a folder that loads (``*epoch=N.pt`` by N, or a newer ``*final*.pt``), or None.
 
     An unreadable (truncated, corrupt) newer file is skipped with a warning naming it; see
@@ -475,12 +476,12 @@ def _scalar_terms(output: Any) -> dict:
 def build_stage1_trainer(
     network: NeurEPDiffAutoencoder,
     train_loader: Iterable,
-    device: Union[str, torch.device] = "cpu",
+    device: str | torch.device = "cpu",
     autoencoder_epochs: int = 1,
     propagator_epochs: int = 1,
     joint_epochs: int = 1,
-    schedule: Optional[Union[Sequence, Mapping]] = None,
-    loss_function: Optional[Stage1Loss] = None,
+    schedule: Sequence | Mapping | None = None,
+    loss_function: Stage1Loss | None = None,
     sigma: float = 0.05,
     energy_weight: float = 0.5,
     eta: float = 100.0,
@@ -490,24 +491,24 @@ def build_stage1_trainer(
     joint_registration: str = "numerical",
     lr: float = 5e-4,
     weight_decay: float = 1e-4,
-    lr_schedule: Optional[str] = None,
+    lr_schedule: str | None = None,
     lr_min_factor: float = 0.05,
     identity_fraction: float = 0.0,
-    optimizer: Optional[torch.optim.Optimizer] = None,
-    val_loader: Optional[Iterable] = None,
+    optimizer: torch.optim.Optimizer | None = None,
+    val_loader: Iterable | None = None,
     val_interval: int = 1,
     data_range: float = 1.0,
     ssim_win_size: int = 7,
-    checkpoint_dir: Optional[Union[str, os.PathLike]] = None,
+    checkpoint_dir: str | os.PathLike | None = None,
     checkpoint_interval: int = 1,
-    n_saved: Optional[int] = None,
+    n_saved: int | None = None,
     resume: bool = True,
-    tensorboard_dir: Optional[Union[str, os.PathLike]] = None,
+    tensorboard_dir: str | os.PathLike | None = None,
     progress: bool = True,
     log_every: int = 0,
     source_key: str = "source",
     target_key: str = "target",
-    extra_handlers: Optional[Sequence] = None,
+    extra_handlers: Sequence | None = None,
 ) -> Stage1Trainer:
     """Build the stage-1 trainer with MONAI handlers (plain function for bundle configs).
 
@@ -682,7 +683,7 @@ def train_autoencoder(network: NeurEPDiffAutoencoder, train_loader: Iterable, **
 
 
 def load_autoencoder(
-    checkpoint: Union[str, os.PathLike], map_location: Union[str, torch.device] = "cpu"
+    checkpoint: str | os.PathLike, map_location: str | torch.device = "cpu"
 ) -> NeurEPDiffAutoencoder:
     """Rebuild a trained :class:`NeurEPDiffAutoencoder` from a stage-1 checkpoint file.
 

@@ -13,7 +13,7 @@ in float16. An empty batch gives an empty result.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Optional, Union
-
 import torch
 from monai.utils import LossReduction
 from torch.nn.modules.loss import _Loss
@@ -48,7 +46,7 @@ class GeodesicLoss(_Loss):
         mse_weight: float = 1.0,
         relative_weight: float = 0.0,
         eps: float = 1e-6,
-        reduction: Union[LossReduction, str] = LossReduction.MEAN,
+        reduction: LossReduction | str = LossReduction.MEAN,
     ) -> None:
         super().__init__(reduction=LossReduction(reduction).value)
         if not isinstance(metric, FluidMetric):
@@ -88,7 +86,7 @@ class GeodesicLoss(_Loss):
         with torch.no_grad():
             return shoot(velocities[:, 0].detach(), self.metric, num_steps=velocities.shape[1] - 1, method=self.method)
 
-    def terms(self, velocities: torch.Tensor, reference: Optional[torch.Tensor] = None) -> dict[str, torch.Tensor]:
+    def terms(self, velocities: torch.Tensor, reference: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Per-pair terms (no reduction).
 
         Args:
@@ -121,7 +119,7 @@ class GeodesicLoss(_Loss):
             "reference": reference,
         }
 
-    def forward(self, velocities: torch.Tensor, reference: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def forward(self, velocities: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
         """
         Args:
             velocities: predicted path ``(B, T+1, D, *S)``.

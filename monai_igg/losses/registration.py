@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Union
-
 import torch
 from monai.utils import LossReduction
 from torch.nn.modules.loss import _Loss as _TorchLoss
@@ -13,7 +11,7 @@ from monai_igg.geodesic import FluidMetric
 __all__ = ["RegistrationLoss", "reduce_loss"]
 
 
-def reduce_loss(per_sample: torch.Tensor, reduction: Union[LossReduction, str]) -> torch.Tensor:
+def reduce_loss(per_sample: torch.Tensor, reduction: LossReduction | str) -> torch.Tensor:
     """Apply a MONAI ``LossReduction`` (``"mean"``, ``"sum"``, ``"none"``) to a ``(B,)`` tensor."""
     reduction = LossReduction(reduction).value
     if reduction == LossReduction.MEAN.value:
@@ -50,7 +48,7 @@ class RegistrationLoss(_TorchLoss):
         sigma: float = 0.05,
         energy_weight: float = 0.5,
         normalize: bool = True,
-        reduction: Union[LossReduction, str] = LossReduction.MEAN,
+        reduction: LossReduction | str = LossReduction.MEAN,
     ) -> None:
         super().__init__(reduction=LossReduction(reduction).value)
         if not isinstance(metric, FluidMetric):

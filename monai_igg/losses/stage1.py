@@ -16,7 +16,7 @@ paper), so it does not appear here. Which terms are active depends on the traini
 
 from __future__ import annotations
 
-from typing import Mapping, Optional, Union
+from collections.abc import Mapping
 
 import torch
 from monai.utils import LossReduction
@@ -67,7 +67,7 @@ class Stage1Loss(_Loss):
         mse_weight: float = 1.0,
         relative_weight: float = 0.0,
         normalize: bool = True,
-        reduction: Union[LossReduction, str] = LossReduction.MEAN,
+        reduction: LossReduction | str = LossReduction.MEAN,
     ) -> None:
         super().__init__(reduction=LossReduction(reduction).value)
         if eta < 0:
@@ -85,7 +85,7 @@ class Stage1Loss(_Loss):
         output: Mapping[str, torch.Tensor],
         target: torch.Tensor,
         stage: str = "joint",
-        reference: Optional[torch.Tensor] = None,
+        reference: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Per-pair weighted terms of the active stage.
 
@@ -139,7 +139,7 @@ class Stage1Loss(_Loss):
         output: Mapping[str, torch.Tensor],
         target: torch.Tensor,
         stage: str = "joint",
-        reference: Optional[torch.Tensor] = None,
+        reference: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Reduced objective; arguments as for :meth:`terms`."""
         return reduce_loss(self.terms(output, target, stage, reference)["loss"], self.reduction)

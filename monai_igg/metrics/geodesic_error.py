@@ -15,8 +15,6 @@ evaluators.
 
 from __future__ import annotations
 
-from typing import Optional, Union
-
 import torch
 from monai.metrics import CumulativeIterationMetric
 from monai.metrics.utils import do_metric_reduction
@@ -111,9 +109,9 @@ def image_error(pred_images: torch.Tensor, ref_images: torch.Tensor) -> torch.Te
 def geodesic_errors(
     pred_velocities: torch.Tensor,
     ref_velocities: torch.Tensor,
-    source: Optional[torch.Tensor] = None,
-    pred_phi: Optional[torch.Tensor] = None,
-    pred_phi_inv: Optional[torch.Tensor] = None,
+    source: torch.Tensor | None = None,
+    pred_phi: torch.Tensor | None = None,
+    pred_phi_inv: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """All four per-step errors of a learned path against the numerical one.
 
@@ -180,7 +178,7 @@ class GeodesicErrorMetric(CumulativeIterationMetric):
         self,
         error: str = "velocity_relative_l2",
         skip_first: bool = True,
-        reduction: Union[MetricReduction, str] = MetricReduction.MEAN,
+        reduction: MetricReduction | str = MetricReduction.MEAN,
         get_not_nans: bool = False,
     ) -> None:
         super().__init__()
@@ -191,13 +189,13 @@ class GeodesicErrorMetric(CumulativeIterationMetric):
         self.reduction = reduction
         self.get_not_nans = get_not_nans
 
-    def _compute_tensor(self, y_pred: torch.Tensor, y: Optional[torch.Tensor] = None, **kwargs) -> torch.Tensor:
+    def _compute_tensor(self, y_pred: torch.Tensor, y: torch.Tensor | None = None, **kwargs) -> torch.Tensor:
         if y is None:
             raise ValueError(f"{type(self).__name__} needs the reference sequence y, got None.")
         values = _FUNCTIONS[self.error](y_pred, y)
         return values[:, 1:] if self.skip_first else values
 
-    def aggregate(self, reduction: Union[MetricReduction, str, None] = None):
+    def aggregate(self, reduction: MetricReduction | str | None = None):
         """Reduce the buffered ``(N, steps)`` values with ``reduction`` (default: the constructor's)."""
         data = self.get_buffer()
         if not isinstance(data, torch.Tensor):

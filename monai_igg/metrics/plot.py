@@ -7,8 +7,8 @@ changes the global matplotlib backend of the caller and works without a display.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -33,10 +33,10 @@ def _as_2d(values) -> np.ndarray:
 
 
 def plot_geodesic_errors(
-    errors: Mapping[str, Union[torch.Tensor, np.ndarray, Sequence[float]]],
-    filename: Union[str, os.PathLike],
-    times: Optional[Sequence[float]] = None,
-    title: Optional[str] = None,
+    errors: Mapping[str, torch.Tensor | np.ndarray | Sequence[float]],
+    filename: str | os.PathLike,
+    times: Sequence[float] | None = None,
+    title: str | None = None,
     dpi: int = 120,
 ) -> Path:
     """Write one panel per error curve: the mean over pairs with a +-1 std band.

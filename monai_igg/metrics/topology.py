@@ -8,8 +8,6 @@ Functions accept a single displacement ``(B, D, *S)`` or a sequence ``(B, T+1, D
 
 from __future__ import annotations
 
-from typing import Optional, Union
-
 import torch
 from monai.metrics import CumulativeIterationMetric
 from monai.metrics.utils import do_metric_reduction
@@ -22,7 +20,7 @@ __all__ = ["detjac", "detjac_min", "folding_fraction", "TopologyMetric", "TOPOLO
 TOPOLOGY_METRICS = ("folding_fraction", "detjac_min")
 
 
-def _is_sequence(ddf: torch.Tensor, sequence: Optional[bool]) -> bool:
+def _is_sequence(ddf: torch.Tensor, sequence: bool | None) -> bool:
     """Resolve the layout: ``(B, D, *S)`` (False) or ``(B, T+1, D, *S)`` (True)."""
     if not isinstance(ddf, torch.Tensor) or ddf.ndim not in (4, 5, 6):
         shape = tuple(ddf.shape) if isinstance(ddf, torch.Tensor) else type(ddf).__name__
@@ -41,7 +39,7 @@ def _is_sequence(ddf: torch.Tensor, sequence: Optional[bool]) -> bool:
     return bool(sequence)
 
 
-def detjac(ddf: torch.Tensor, sequence: Optional[bool] = None) -> torch.Tensor:
+def detjac(ddf: torch.Tensor, sequence: bool | None = None) -> torch.Tensor:
     """Jacobian determinant of ``id + ddf`` for a field or a sequence of fields.
 
     Args:
@@ -60,7 +58,7 @@ def detjac(ddf: torch.Tensor, sequence: Optional[bool] = None) -> torch.Tensor:
     return jacobian_determinant(ddf.reshape(b * t, *ddf.shape[2:])).reshape(b, t, *ddf.shape[3:])
 
 
-def detjac_min(ddf: torch.Tensor, sequence: Optional[bool] = None) -> torch.Tensor:
+def detjac_min(ddf: torch.Tensor, sequence: bool | None = None) -> torch.Tensor:
     """Minimum Jacobian determinant per map.
 
     Args:
@@ -73,7 +71,7 @@ def detjac_min(ddf: torch.Tensor, sequence: Optional[bool] = None) -> torch.Tens
     return detjac(ddf, sequence).flatten(2).amin(-1)
 
 
-def folding_fraction(ddf: torch.Tensor, threshold: float = 0.0, sequence: Optional[bool] = None) -> torch.Tensor:
+def folding_fraction(ddf: torch.Tensor, threshold: float = 0.0, sequence: bool | None = None) -> torch.Tensor:
     """Fraction of voxels with ``det(I + D ddf) <= threshold``.
 
     Args:
@@ -108,8 +106,8 @@ class TopologyMetric(CumulativeIterationMetric):
     def __init__(
         self,
         kind: str = "folding_fraction",
-        sequence: Optional[bool] = None,
-        reduction: Union[MetricReduction, str] = MetricReduction.MEAN,
+        sequence: bool | None = None,
+        reduction: MetricReduction | str = MetricReduction.MEAN,
         get_not_nans: bool = False,
     ) -> None:
         super().__init__()
@@ -120,12 +118,12 @@ class TopologyMetric(CumulativeIterationMetric):
         self.reduction = reduction
         self.get_not_nans = get_not_nans
 
-    def _compute_tensor(self, y_pred: torch.Tensor, y: Optional[torch.Tensor] = None, **kwargs) -> torch.Tensor:
+    def _compute_tensor(self, y_pred: torch.Tensor, y: torch.Tensor | None = None, **kwargs) -> torch.Tensor:
         if self.kind == "folding_fraction":
             return folding_fraction(y_pred, sequence=self.sequence)
         return detjac_min(y_pred, sequence=self.sequence)
 
-    def aggregate(self, reduction: Union[MetricReduction, str, None] = None):
+    def aggregate(self, reduction: MetricReduction | str | None = None):
         """Reduce the buffered values with ``reduction`` (default: the constructor's)."""
         data = self.get_buffer()
         if not isinstance(data, torch.Tensor):

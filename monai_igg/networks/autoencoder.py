@@ -26,7 +26,8 @@ would cost more than shooting EPDiff itself.
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping, Optional, Sequence, Union
+from collections.abc import Mapping, Sequence
+from typing import Any, Union
 
 import torch
 import torch.nn as nn
@@ -104,7 +105,7 @@ def _default_channels(levels: int, base: int = 16, cap: int = 128) -> tuple[int,
     return tuple(min(base * 2**i, cap) for i in range(max(levels, 1)))
 
 
-def _resolve_channels(downsample: int, channels: Optional[Sequence[int]]) -> tuple[int, tuple[int, ...]]:
+def _resolve_channels(downsample: int, channels: Sequence[int] | None) -> tuple[int, tuple[int, ...]]:
     """Levels of ``downsample`` and one channel count per level (defaults when ``channels`` is None)."""
     levels = _check_downsample(downsample)
     chans = tuple(channels) if channels is not None else _default_channels(levels)
@@ -136,7 +137,7 @@ class NeurEPDiffEncoder(nn.Module):
         in_channels: int,
         latent_channels: int,
         downsample: int = 8,
-        channels: Optional[Sequence[int]] = None,
+        channels: Sequence[int] | None = None,
         blocks_per_level: int = 1,
         act: ActType = "GELU",
         norm: ActType = None,
@@ -198,9 +199,9 @@ class NeurEPDiffDecoder(nn.Module):
         latent_channels: int,
         downsample: int,
         metric: FluidMetric,
-        channels: Optional[Sequence[int]] = None,
+        channels: Sequence[int] | None = None,
         velocity_smoothing: float = 1.0,
-        learned_levels: Optional[int] = None,
+        learned_levels: int | None = None,
         blocks_per_level: int = 1,
         act: ActType = "GELU",
         norm: ActType = None,
@@ -299,14 +300,14 @@ class NeurEPDiffAutoencoder(nn.Module):
         latent_channels: int = 20,
         downsample: int = 8,
         num_steps: int = 7,
-        metric: Union[FluidMetric, Mapping[str, Any], None] = None,
+        metric: FluidMetric | Mapping[str, Any] | None = None,
         fno_modes: int = 8,
         fno_width: int = 20,
         fno_layers: int = 4,
         residual_propagation: bool = True,
-        channels: Optional[Sequence[int]] = None,
+        channels: Sequence[int] | None = None,
         velocity_smoothing: float = 1.0,
-        decoder_levels: Optional[int] = None,
+        decoder_levels: int | None = None,
         blocks_per_level: int = 1,
         act: ActType = "GELU",
         norm: ActType = None,
@@ -436,7 +437,7 @@ class NeurEPDiffAutoencoder(nn.Module):
         self._check_pair(source, target)
         return self.encoder(source, target)
 
-    def propagate(self, z0: torch.Tensor, num_steps: Optional[int] = None) -> torch.Tensor:
+    def propagate(self, z0: torch.Tensor, num_steps: int | None = None) -> torch.Tensor:
         """Latent geodesic by the FNO propagator.
 
         Args:

@@ -13,7 +13,8 @@ which the FFT-based global convolution is exact, so no padding is involved anywh
 from __future__ import annotations
 
 import itertools
-from typing import Optional, Sequence, Union
+from collections.abc import Sequence
+from typing import Union
 
 import torch
 import torch.nn as nn
@@ -55,7 +56,7 @@ class SpectralConv(nn.Module):
     """
 
     def __init__(
-        self, spatial_dims: int, in_channels: int, out_channels: int, modes: Union[int, Sequence[int]]
+        self, spatial_dims: int, in_channels: int, out_channels: int, modes: int | Sequence[int]
     ) -> None:
         super().__init__()
         if spatial_dims not in (2, 3):
@@ -133,7 +134,7 @@ class FNOBlock(nn.Module):
     """
 
     def __init__(
-        self, spatial_dims: int, channels: int, modes: Union[int, Sequence[int]], act: ActType = "GELU"
+        self, spatial_dims: int, channels: int, modes: int | Sequence[int], act: ActType = "GELU"
     ) -> None:
         super().__init__()
         self.spatial_dims = spatial_dims
@@ -178,7 +179,7 @@ class FNO(nn.Module):
         in_channels: int,
         out_channels: int,
         width: int = 20,
-        modes: Union[int, Sequence[int]] = 8,
+        modes: int | Sequence[int] = 8,
         num_layers: int = 4,
         act: ActType = "GELU",
         zero_init_output: bool = False,
@@ -248,7 +249,7 @@ class LatentGeodesicPropagator(nn.Module):
         channels: int,
         num_steps: int = 7,
         width: int = 20,
-        modes: Union[int, Sequence[int]] = 8,
+        modes: int | Sequence[int] = 8,
         num_layers: int = 4,
         act: ActType = "GELU",
         residual: bool = True,
@@ -265,13 +266,13 @@ class LatentGeodesicPropagator(nn.Module):
             zero_init_output=residual,
         )
 
-    def step(self, z: torch.Tensor, dt: Optional[float] = None) -> torch.Tensor:
+    def step(self, z: torch.Tensor, dt: float | None = None) -> torch.Tensor:
         """One step ``z_t -> z_{t+1}``; z: (B, C, *s); ``dt`` defaults to ``1 / num_steps``."""
         if not self.residual:
             return self.operator(z)
         return z + (1.0 / self.num_steps if dt is None else dt) * self.operator(z)
 
-    def forward(self, z0: torch.Tensor, num_steps: Union[int, None] = None) -> torch.Tensor:
+    def forward(self, z0: torch.Tensor, num_steps: int | None = None) -> torch.Tensor:
         """
         Args:
             z0: (B, C, *s) initial latent velocity.

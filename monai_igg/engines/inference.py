@@ -1,0 +1,544 @@
+"""Inference of the bundles: a MONAI ``SupervisedEvaluator`` that samples geodesic futures of templates.
+
+- :func:`inference_items` resolves the inputs (explicit items, one ``--template``, or a datalist split) and
+  their covariates (flags > the entry's own > parsed from the instruction);
+- :class:`InferenceDataset`, :func:`list_collate` and :class:`IGGPrepareBatch` feed them to the evaluator;
+- :class:`IGGInferer` is a MONAI ``Inferer`` around :class:`~monai_igg.engines.sampler.IGGSampler`;
+- :class:`IGGSampleWriter` writes NIfTI / PNG / GIF sequences, DetJac maps, confidence maps and a
+  ``summary.json``;
+- :func:`build_text_encoder` makes the text encoder by name.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from monai.config import PathLike
+from monai.inferers import Inferer
+from monai.utils import CommonKeys as Keys
+from torch import nn
+
+from monai_igg.networks.covariates import covariate_keys
+
+__all__ = [
+    "build_text_encoder",
+    "inference_items",
+    "InferenceDataset",
+    "list_collate",
+    "IGGPrepareBatch",
+    "IGGInferer",
+    "IGGSampleWriter",
+]
+
+logger = logging.getLogger(__name__)
+
+
+def build_text_encoder(name: str | None = "minilm", device: Any = "cpu", **kwargs: Any):
+    """A text encoder by name: ``"minilm"`` (offline, default), ``"clip"`` (``model_name_or_path=``),
+    ``"precomputed"`` (``path=``) or ``None`` / ``"none"`` (every instruction is the null text).
+
+    Raises:
+        ValueError: unknown name.
+    """
+    from monai_igg.networks.text import CLIPTextEncoder, MiniLMTextEncoder, PrecomputedTextEncoder
+
+    key = "none" if name is None else str(name).lower()
+    if key == "none":
+        return None
+    if key == "minilm":
+        return MiniLMTextEncoder(device=device, **kwargs)
+    if key == "clip":
+        return CLIPTextEncoder(device=device, **kwargs)
+    if key == "precomputed":
+        return PrecomputedTextEncoder(**kwargs)
+    raise ValueError(f"text encoder must be 'minilm', 'clip', 'precomputed' or None, got {name!r}.")
+
+
+_COVARIATE_KEYS = {task: covariate_keys(task) for task in ("brain", "plant")}  # owner: networks.covariates
+
+
+def _item_name(entry: Mapping[str, Any], index: int) -> str:
+    parts = [f"{index:03d}"]
+    for key in ("subject", "session_target"):
+        if entry.get(key) not in (None, ""):
+            parts.append(str(entry[key]))
+    name = "_".join(parts)
+    return "".join(c if c.isalnum() or c in "-_." else "-" for c in name)
+
+
+def inference_items(
+    datalist: PathLike | None = None,
+    data_list_key: str = "test",
+    task: str = "brain",
+    template: PathLike | None = None,
+    instruction: str | None = None,
+    covariates: Mapping[str, Any] | None = None,
+    items: Sequence[Mapping[str, Any]] | None = None,
+    max_items: int | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    parse_instructions: bool = True,
+) -> list[dict[str, Any]]:
+    """The (template, instruction, covariates) inputs of an inference run.
+
+    Covariates of each input, highest priority first: ``overrides`` (the bundle's ``--interval_years``,
+    ``--age``, ``--sex``, ``--diagnosis`` / ``--interval_hours`` flags; None = not given), the input's own
+    keys (``covariates``, datalist metadata), then what :func:`monai_igg.transforms.parse_instruction`
+    reads from its instruction text (``parse_instructions``), so that an instruction typed alone sets the
+    covariates the model was trained on.
+
+    Precedence: ``items`` (a list of dicts with ``source`` and optional ``text`` and covariate keys),
+    then one ``template`` (with ``instruction`` and ``covariates``), then the ``data_list_key`` split of
+    ``datalist`` (its real instructions and covariates; the targets are not used).
+
+    Args:
+        datalist: datalist JSON.
+        data_list_key: split used from the datalist.
+        task: ``"brain"`` or ``"plant"`` (selects the covariate keys and the instruction wording).
+        template: one template image (NIfTI; a label PNG for plants).
+        instruction: its instruction (None: built from ``covariates`` when they are complete, else null).
+        covariates: e.g. ``{"age": 72, "sex": "F", "diagnosis": "AD", "interval_years": 4}``.
+        items: explicit inputs.
+        max_items: keep the first N.
+        overrides: covariates applied to every input (None values are ignored).
+        parse_instructions: fill missing covariates from the instruction text.
+
+    Returns:
+        list of dicts with ``source`` (path), ``text``, ``covariates`` (dict), ``name`` and the other keys.
+
+    Raises:
+        FileNotFoundError: a missing template file.
+        ValueError: no input at all (zero templates; the message names the datalist and list), or an item
+            without ``source``.
+    """
+    from monai_igg.data.datalist import load_longitudinal_datalist
+    from monai_igg.data.dataset import build_text
+    from monai_igg.transforms.instruction_parser import merge_covariates, parse_instruction
+
+    if items is not None:
+        raw = [dict(i) for i in items]
+    elif template is not None:
+        raw = [{"source": str(template), **dict(covariates or {})}]
+        if instruction is not None:
+            raw[0]["text"] = instruction
+    elif datalist is not None:
+        raw = load_longitudinal_datalist(datalist, data_list_key=data_list_key, task=task, check_files=False)
+    else:
+        raise ValueError("inference needs inputs: set --template (and --instruction), --items or --datalist.")
+    if max_items is not None:
+        raw = raw[: int(max_items)]
+    out = []
+    keys = _COVARIATE_KEYS[task]
+    for i, e in enumerate(raw):
+        if not e.get("source"):
+            raise ValueError(f"inference input [{i}] has no 'source' (template image) key: {e}.")
+        if not Path(e["source"]).is_file():
+            raise FileNotFoundError(f"inference input [{i}]: template '{e['source']}' does not exist.")
+        e = dict(e)
+        flags = {k: v for k, v in dict(overrides or {}).items() if v is not None}
+        unknown = sorted(set(flags) - set(keys))
+        if unknown:
+            raise ValueError(f"unknown covariate override(s) {unknown} for task {task!r}; known: {list(keys)}.")
+        explicit = {k: e[k] for k in keys if e.get(k) is not None}
+        parsed = parse_instruction(e["text"], task=task) if parse_instructions and e.get("text") else {}
+        e.update(merge_covariates(merge_covariates(parsed, explicit), flags))
+        if not e.get("text"):
+            try:
+                e["text"] = build_text(e, task=task)
+            except (KeyError, ValueError):
+                e["text"] = ""  # incomplete metadata: the null instruction (covariate tokens still apply)
+        e["covariates"] = {k: e[k] for k in keys if e.get(k) is not None}
+        e.setdefault("name", _item_name(e, i))
+        out.append(e)
+    if not out:
+        origin = "the given items" if items is not None else f"datalist '{datalist}', list {data_list_key!r}"
+        cut = f" after max_items={max_items}" if max_items is not None else ""
+        raise ValueError(f"no inference inputs found: zero templates in {origin}{cut}.")
+    return out
+
+
+def _load_template(path: PathLike, task: str) -> torch.Tensor:
+    """A template image ``(C, *S)``: a MONAI-readable image (brain), or an RGB label PNG in [0, 1] (plant)."""
+    from monai.data import MetaTensor
+
+    from monai_igg.data.io import load_image
+
+    if task == "plant":
+        from PIL import Image
+
+        rgb = np.asarray(Image.open(path).convert("RGB"), dtype=np.float32) / 255.0
+        img = MetaTensor(torch.from_numpy(np.moveaxis(rgb, -1, 0).copy()))
+        img.meta["filename_or_obj"] = str(path)
+        return img
+    return load_image(path)
+
+
+class InferenceDataset(torch.utils.data.Dataset):
+    """Loads the template of each :func:`inference_items` entry (``source`` becomes a ``(C, *S)`` MetaTensor).
+
+    Args:
+        items: the entries.
+        task: ``"brain"`` or ``"plant"``.
+        transform: optional callable applied to each loaded dict (e.g. a MONAI ``Resized``).
+    """
+
+    def __init__(
+        self, items: Sequence[Mapping[str, Any]], task: str = "brain", transform: Any = None
+    ) -> None:
+        self.items = [dict(i) for i in items]
+        self.task = task
+        self.transform = transform
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        d = dict(self.items[index])
+        d["source_path"] = str(d["source"])
+        d["source"] = _load_template(d["source"], self.task)
+        if self.transform is not None:
+            d = self.transform(d)
+        return d
+
+
+def list_collate(batch: list) -> list:
+    """``collate_fn`` that keeps a batch as the list of its items (they carry strings and dicts)."""
+    return list(batch)
+
+
+class IGGPrepareBatch:
+    """``prepare_batch`` for a MONAI ``SupervisedEvaluator`` over :class:`InferenceDataset` batches.
+
+    Returns ``(templates (M, C, *S), None, (), {"texts": [...], "covariates": [...]})``; the evaluator
+    calls ``inferer(templates, network, texts=..., covariates=...)``.
+    """
+
+    def __call__(
+        self,
+        batchdata: Sequence[Mapping[str, Any]],
+        device: Any = None,
+        non_blocking: bool = False,
+        **kwargs: Any,
+    ):
+        items = list(batchdata)
+        src = [i["source"].as_tensor() if hasattr(i["source"], "as_tensor") else i["source"] for i in items]
+        shapes = {tuple(s.shape) for s in src}
+        if len(shapes) != 1:
+            names = [i.get("name") for i in items]
+            raise ValueError(f"templates of one batch must share a shape, got {sorted(shapes)} for {names}.")
+        templates = torch.stack(src).to(device=device, dtype=torch.float32, non_blocking=non_blocking)
+        covs = [dict(i.get("covariates") or {}) for i in items]
+        return templates, None, (), {"texts": [str(i.get("text") or "") for i in items], "covariates": covs}
+
+
+class IGGInferer(Inferer):
+    """MONAI ``Inferer`` that samples IGG sequences: ``inferer(templates, diffusion, texts, covariates)``.
+
+    Args:
+        autoencoder: the trained stage-1 model.
+        text_encoder: text encoder (None: instructions must be empty).
+        scheduler: a MONAI scheduler (default DDIM matching the diffusion model).
+        num_samples: sequences per template.
+        image_scale, text_scale: dual-guidance scales.
+        num_inference_steps: denoising steps.
+        confidence_samples: samples of the confidence band per template (0: no band).
+        confidence_batch_size: samples generated at once for the band.
+        batch_size: samples denoised together.
+        seed: seed of the sampling noise (each call advances it, so batches differ).
+        progress: progress bar.
+        parse_instructions: let the sampler fill missing covariates from the instruction texts.
+
+    Returns (``__call__``): dict with ``"samples"`` (:class:`~monai_igg.engines.sampler.IGGSample`, M *
+    num_samples rows) and ``"confidence"`` (list of M :class:`ConfidenceBand`, or None).
+    """
+
+    def __init__(
+        self,
+        autoencoder: nn.Module,
+        text_encoder: Any = None,
+        scheduler: Any = None,
+        num_samples: int = 4,
+        image_scale: float = 1.0,
+        text_scale: float = 1.0,
+        num_inference_steps: int | None = 50,
+        confidence_samples: int = 0,
+        confidence_batch_size: int = 50,
+        batch_size: int | None = None,
+        seed: int = 0,
+        progress: bool = False,
+        parse_instructions: bool = True,
+    ) -> None:
+        super().__init__()
+        if num_samples < 1 or confidence_samples < 0:
+            raise ValueError(
+                f"num_samples must be >= 1 and confidence_samples >= 0, got {num_samples}, "
+                f"{confidence_samples}."
+            )
+        self.autoencoder = autoencoder
+        self.text_encoder = text_encoder
+        self.scheduler = scheduler
+        self.num_samples = int(num_samples)
+        self.image_scale, self.text_scale = float(image_scale), float(text_scale)
+        self.num_inference_steps = num_inference_steps
+        self.confidence_samples = int(confidence_samples)
+        self.confidence_batch_size = int(confidence_batch_size)
+        self.batch_size = batch_size
+        self.seed = int(seed)
+        self.progress = progress
+        self.parse_instructions = bool(parse_instructions)
+        self._calls = 0
+        self._sampler = None
+
+    def sampler(self, network: nn.Module, device: Any):
+        from monai_igg.engines.sampler import IGGSampler
+
+        if self._sampler is None or self._sampler.diffusion is not network:
+            self._sampler = IGGSampler(
+                self.autoencoder.to(device).eval(),
+                network,
+                self.text_encoder,
+                scheduler=self.scheduler,
+                device=device,
+                progress=self.progress,
+                parse_instructions=self.parse_instructions,
+            )
+        return self._sampler
+
+    def __call__(
+        self,
+        inputs: torch.Tensor,
+        network: nn.Module,
+        *args: Any,
+        texts: Any = None,
+        covariates: Any = None,
+        **kwargs: Any,
+    ) -> dict[str, Any]:
+        sampler = self.sampler(network, inputs.device)
+        if self.text_encoder is None and texts is not None:
+            # no text encoder configured: every instruction is the null text (covariate tokens still apply)
+            texts = None
+        if getattr(network, "covariate_embedding", None) is None:
+            covariates = None  # a model trained without covariate tokens
+        gen = torch.Generator(device=inputs.device).manual_seed(self.seed + self._calls)
+        self._calls += 1
+        samples = sampler.sample(
+            inputs,
+            texts,
+            covariates,
+            num_samples=self.num_samples,
+            image_scale=self.image_scale,
+            text_scale=self.text_scale,
+            num_inference_steps=self.num_inference_steps,
+            generator=gen,
+            batch_size=self.batch_size,
+        )
+        bands = None
+        if self.confidence_samples > 0:
+            texts_l = [texts] * inputs.shape[0] if isinstance(texts, str) or texts is None else list(texts)
+            covs = list(covariates) if isinstance(covariates, Sequence) else [covariates] * inputs.shape[0]
+            bands = [
+                sampler.confidence(
+                    inputs[m : m + 1],
+                    texts_l[m],
+                    [covs[m]] if covs[m] is not None else None,
+                    num_samples=self.confidence_samples,
+                    batch_size=self.confidence_batch_size,
+                    image_scale=self.image_scale,
+                    text_scale=self.text_scale,
+                    num_inference_steps=self.num_inference_steps,
+                    generator=gen,
+                )
+                for m in range(inputs.shape[0])
+            ]
+        return {"samples": samples, "confidence": bands}
+
+
+def _frame_times(covariates: Mapping[str, Any] | None, num_steps: int) -> tuple[list[float] | None, str]:
+    """Frame times for figure labels: frame k of a geodesic ray to ``tau`` lies at ``k / T * tau``."""
+    cov = dict(covariates or {})
+    for key, unit in (("interval_years", "y"), ("interval_hours", "h")):
+        value = cov.get(key)
+        if isinstance(value, (int, float)) and math.isfinite(float(value)):
+            return [float(value) * k / max(num_steps, 1) for k in range(num_steps + 1)], unit
+    return None, ""
+
+
+def _save_rgb_png(image: torch.Tensor, path: Path) -> Path:
+    from PIL import Image
+
+    arr = np.clip(np.moveaxis(image[:3].numpy(), 0, -1), 0.0, 1.0)
+    Image.fromarray((arr * 255 + 0.5).astype(np.uint8)).save(path)
+    return path
+
+
+class IGGSampleWriter:
+    """Evaluator handler writing each template's samples and a ``summary.json`` at the end.
+
+    Per template (folder ``output_dir/<name>/``): for every sample ``k`` the sequence and its DetJac maps
+    as NIfTI (``sample{k}_images.nii.gz``, ``sample{k}_detjac.nii.gz``, the template's affine; time on
+    the 4th axis), a PNG montage of the frames above their DetJac maps, an animated GIF, optionally the
+    velocities (``sample{k}_velocity.nii.gz``, components last); with a confidence band
+    ``confidence.png`` and ``confidence_{mean,std,lower,upper}.nii.gz``; and ``template.nii.gz``.
+
+    Args:
+        output_dir: the output folder.
+        save_nifti, save_png, save_gif, save_velocities: which files to write.
+        zoom: integer up-scaling of PNG / GIF tiles.
+        detjac_range: DetJac values at full blue / red in the montage.
+        gif_duration_ms: frame duration of the GIF.
+    """
+
+    def __init__(
+        self,
+        output_dir: PathLike,
+        save_nifti: bool = True,
+        save_png: bool = True,
+        save_gif: bool = True,
+        save_velocities: bool = False,
+        zoom: int = 2,
+        detjac_range: Sequence[float] = (0.5, 2.0),
+        gif_duration_ms: int = 250,
+    ) -> None:
+        self.output_dir = Path(output_dir)
+        self.save_nifti, self.save_png, self.save_gif = save_nifti, save_png, save_gif
+        self.save_velocities = save_velocities
+        self.zoom = int(zoom)
+        self.detjac_range = (float(detjac_range[0]), float(detjac_range[1]))
+        self.gif_duration_ms = int(gif_duration_ms)
+        self.records: list[dict[str, Any]] = []
+
+    def attach(self, engine: Any) -> None:
+        from ignite.engine import Events
+
+        engine.add_event_handler(Events.STARTED, self._reset)
+        engine.add_event_handler(Events.ITERATION_COMPLETED, self._write_batch)
+        engine.add_event_handler(Events.COMPLETED, self._write_summary)
+
+    def _reset(self, engine: Any) -> None:
+        self.records = []
+
+    def _write_batch(self, engine: Any) -> None:
+        from monai_igg.data.io import save_field, save_image
+        from monai_igg.engines.writers import (
+            save_confidence_png,
+            save_gif,
+            save_montage_png,
+            save_sequence_nifti,
+        )
+
+        items = engine.state.batch
+        out = engine.state.output[Keys.PRED]
+        res, bands = out["samples"], out["confidence"]
+        idx = res.template_index.cpu()
+        for m, item in enumerate(items):
+            folder = self.output_dir / str(item["name"])
+            folder.mkdir(parents=True, exist_ok=True)
+            tmpl = item["source"]
+            files: list[str] = []
+            affine = tmpl.affine if hasattr(tmpl, "affine") else None
+            if self.save_nifti:
+                plain_tmpl = (tmpl.as_tensor() if hasattr(tmpl, "as_tensor") else tmpl).cpu()
+                if plain_tmpl.shape[0] == 1:
+                    files.append(str(save_image(plain_tmpl, folder / "template.nii.gz", affine)))
+                else:  # RGB label maps (plants): as an image
+                    files.append(str(_save_rgb_png(plain_tmpl, folder / "template.png")))
+            rows = torch.nonzero(idx == m).reshape(-1).tolist()
+            times, unit = _frame_times(item.get("covariates"), res.images.shape[1] - 1)
+            sample_stats = []
+            for k, r in enumerate(rows):
+                images, detjac = res.images[r].cpu(), res.detjac[r].cpu()
+                stem = f"sample{k:02d}"
+                if self.save_nifti:
+                    files += map(str, save_sequence_nifti(images, folder, stem, template=tmpl, detjac=detjac))
+                if self.save_velocities:
+                    files.append(
+                        str(
+                            save_field(
+                                res.velocities[r].cpu(),
+                                folder / f"{stem}_velocity.nii.gz",
+                                affine,
+                                geodesic=True,
+                            )
+                        )
+                    )
+                if self.save_png:
+                    files.append(
+                        str(
+                            save_montage_png(
+                                images,
+                                folder / f"{stem}_montage.png",
+                                detjac=detjac,
+                                zoom=self.zoom,
+                                detjac_range=self.detjac_range,
+                                times=times,
+                                time_unit=unit,
+                            )
+                        )
+                    )
+                if self.save_gif:
+                    files.append(
+                        str(
+                            save_gif(
+                                images,
+                                folder / f"{stem}.gif",
+                                zoom=self.zoom,
+                                duration_ms=self.gif_duration_ms,
+                            )
+                        )
+                    )
+                sample_stats.append(
+                    {
+                        "sample": k,
+                        "folding_fraction": float(res.folding_fraction[r]),
+                        "detjac_min": float(detjac.min()),
+                        "detjac_max": float(detjac.max()),
+                    }
+                )
+            record: dict[str, Any] = {
+                "name": str(item["name"]),
+                "template": str(item.get("source_path", "")),
+                "text": str(item.get("text", "")),
+                "covariates": {
+                    k: (v if isinstance(v, (int, float, str)) else str(v))
+                    for k, v in dict(item.get("covariates") or {}).items()
+                },
+                "num_samples": len(rows),
+                "samples": sample_stats,
+            }
+            if bands is not None:
+                band = bands[m]
+                if self.save_png:
+                    files.append(str(save_confidence_png(
+                        band, folder / "confidence.png", zoom=self.zoom, times=times, time_unit=unit
+                    )))
+                if self.save_nifti:
+                    for key in ("mean", "std", "lower", "upper"):
+                        files += map(
+                            str,
+                            save_sequence_nifti(
+                                getattr(band, key).cpu(), folder, f"confidence_{key}", template=tmpl
+                            ),
+                        )
+                record["confidence"] = {
+                    "num_samples": band.num_samples,
+                    "max_std": float(band.std.max()),
+                    "folding_fraction": float(band.folding_fraction),
+                }
+            record["files"] = [os.path.relpath(f, self.output_dir) for f in files]
+            self.records.append(record)
+
+    def _write_summary(self, engine: Any) -> None:
+        self.output_dir.mkdir(parents=True, exist_ok=True)
+        doc = {"num_templates": len(self.records), "items": self.records}
+        (self.output_dir / "summary.json").write_text(json.dumps(doc, indent=2) + "\n")
+        n = sum(r["num_samples"] for r in self.records)
+        logger.info(
+            f"IGG inference: {n} sequences of {len(self.records)} templates written to {self.output_dir}"
+        )
