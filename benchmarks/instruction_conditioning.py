@@ -66,8 +66,8 @@ def main() -> None:
     warnings.filterwarnings("ignore", category=UserWarning)
     out = Path(args.output_dir)
     datalist = Path(args.datalist) if args.datalist else next((out / "data").glob("*/datalist.json"))
-    ae = load_autoencoder(out / "models" / "autoencoder.pt").eval()
-    net = load_diffusion(out / "models" / "diffusion.pt").eval()
+    ae = load_autoencoder(out / "models" / "model_autoencoder.pt").eval()
+    net = load_diffusion(out / "models" / "model.pt").eval()
     te = build_text_encoder("minilm")
     ds = LongitudinalDataset(datalist, data_list_key="test", load_ground_truth=True)
     templates: dict = {}

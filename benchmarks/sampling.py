@@ -130,14 +130,14 @@ def stage2(args, ae, text_encoder, train: list[dict], val: list[dict], device) -
         num_train_timesteps=500, schedule="cosine", prediction_type=args.prediction_type,
     )
     trainer = build_stage2_trainer(
-        net, ds, autoencoder=ae, val_data=ds_val, device=device, max_epochs=args.stage2_epochs,
-        batch_size=args.batch_size, lr=args.stage2_lr, ema_decay=0.995, output_dir=out,
-        save_interval=max(args.stage2_epochs // 4, 1), n_saved=1, val_interval=max(args.stage2_epochs // 2, 1),
-        val_num_inference_steps=25, progress=False,
+        net, ds, autoencoder=ae, val_loader=ds_val, device=device, max_epochs=args.stage2_epochs,
+        batch_size=args.batch_size, lr=args.stage2_lr, ema_decay=0.995, checkpoint_dir=out, tensorboard_dir=out / "tb",
+        checkpoint_interval=max(args.stage2_epochs // 4, 1), n_saved=1, val_interval=max(args.stage2_epochs // 2, 1),
+        resume=False, val_num_inference_steps=25, progress=False,
     )
     trainer.run()
     print(f"stage 2: {args.stage2_epochs} epochs in {time.perf_counter() - t0:.0f} s; last loss "
-          f"{float(trainer.state.output['loss']):.4f}; validation " + ", ".join(
+          f"{float(trainer.state.output[0]['loss']):.4f}; validation " + ", ".join(
               f"{k}={float(v):.4g}" for k, v in trainer.evaluator.state.metrics.items()), flush=True)
     return trainer.ema.module.eval()
 

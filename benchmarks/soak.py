@@ -62,7 +62,7 @@ def peak_mib() -> float:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model-dir", default="outputs/igg_brain_quick/models",
-                   help="folder with autoencoder.pt and diffusion.pt")
+                   help="folder with model_autoencoder.pt and model.pt (the bundle's exports)")
     p.add_argument("--datalist", default="outputs/igg_brain_quick/data/simulated_brain_2d_64/datalist.json")
     p.add_argument("--data-list-key", default="test")
     p.add_argument("--num-samples", type=int, default=10_000)
@@ -82,8 +82,8 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit("error: --num-samples and --batch-size must be >= 1")
     torch.set_num_threads(args.threads)
     model_dir = Path(args.model_dir)
-    autoencoder = load_autoencoder(model_dir / "autoencoder.pt").eval()
-    diffusion = load_diffusion(model_dir / "diffusion.pt", use_ema=True).eval()
+    autoencoder = load_autoencoder(model_dir / "model_autoencoder.pt").eval()
+    diffusion = load_diffusion(model_dir / "model.pt", use_ema=True).eval()
     text_encoder = build_text_encoder(args.text_encoder)
     sampler = IGGSampler(autoencoder, diffusion, text_encoder=text_encoder, progress=False)
     items = inference_items(args.datalist, args.data_list_key)

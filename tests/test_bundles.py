@@ -22,6 +22,7 @@ from monai.bundle import ConfigParser, ConfigWorkflow
 from monai.bundle.config_item import ConfigComponent, ConfigExpression
 from PIL import Image
 
+from monai_igg import evaluation
 from monai_igg.data.datalist import PATH_KEYS
 from monai_igg.engines import bundle as glue
 
@@ -88,6 +89,7 @@ def _tiny(bundle: str) -> dict:
             "val_interval": 3,
             "ssim_win_size": 3,
             "lr_schedule": "cosine_per_stage",
+            "lr_min_factor": 0.05,
             "identity_fraction": 0.5,
         },
         "diffusion_config": {
@@ -342,7 +344,11 @@ def test_multi_gpu_overlay_follows_the_model_zoo_pattern():
             assert mg[f"{stage}#dataloader#shuffle"] is False
         assert "get_rank() == 0" in mg["train#trainer#checkpoint_dir"]
         assert "get_rank() == 0" in mg["train#trainer#tensorboard_dir"]
-        assert "get_rank() == 0" in mg["diffusion#trainer#output_dir"]
+        assert "get_rank() == 0" in mg["diffusion#trainer#checkpoint_dir"]
+        # validation is split over the ranks too, and ranks > 0 log warnings only
+        for key in ("validate#dataloader", "diffusion#val_dataloader"):
+            assert "DistributedSampler" in mg[key], key
+        assert any("quiet_other_ranks" in x for x in mg["initialize"])
         assert "init_distributed" in mg["initialize"][0] and "destroy_distributed" in mg["finalize"][-1]
 
 
@@ -416,17 +422,17 @@ def test_unwritable_output_dir_fails_with_that_message(tmp_path, shared_data):
 
 
 def test_glue_helpers(tmp_path):
-    assert glue.spearman([1, 2, 3, 4], [10, 20, 30, 45]) == pytest.approx(1.0)
-    assert glue.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
-    assert glue.spearman([1, 2, 2, 3], [1, 3, 2, 4]) == pytest.approx(
+    assert evaluation.spearman([1, 2, 3, 4], [10, 20, 30, 45]) == pytest.approx(1.0)
+    assert evaluation.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    assert evaluation.spearman([1, 2, 2, 3], [1, 3, 2, 4]) == pytest.approx(
         0.9486833, abs=1e-6
     )  # ties: average ranks
-    assert np.isnan(glue.spearman([1, 1, 1], [1, 2, 3]))
+    assert np.isnan(evaluation.spearman([1, 1, 1], [1, 2, 3]))
     detjac = torch.ones(2, 1, 4, 4)
     detjac[1, :, :2] = 2.0
     region = torch.zeros(2, 1, 4, 4)
     region[:, :, :2] = 1.0
-    assert glue.region_expansion(detjac, region).tolist() == [1.0, 2.0]
+    assert evaluation.region_expansion(detjac, region).tolist() == [1.0, 2.0]
     assert glue.rank_zero_first(lambda a, b=0: a + b, 1, b=2) == 3
     with pytest.raises(PermissionError, match="no write access"):
         f = tmp_path / "f"
@@ -550,8 +556,8 @@ def test_cli_training_inference_evaluate(trained_2d, tmp_path):
     from monai_igg.engines.stage1 import load_autoencoder
     from monai_igg.engines.stage2 import load_diffusion
 
-    ae = load_autoencoder(out / "models" / "autoencoder.pt")
-    net = load_diffusion(out / "models" / "diffusion.pt")
+    ae = load_autoencoder(out / "models" / "model_autoencoder.pt")
+    net = load_diffusion(out / "models" / "model.pt")
     assert ae.num_steps == NUM_STEPS and net.num_frames == NUM_STEPS + 1 and net.image_shape == (16, 16)
     assert net.text_embed_dim == 384  # MiniLM
     assert bool(net.normalization_fitted)
@@ -648,7 +654,7 @@ def test_multi_gpu_torchrun_cpu(tmp_path, shared_data):
         assert set(w0) == set(w1)
         assert all(torch.equal(w0[k], w1[k]) for k in w0), stage
     # the exported stage-1 weights are rank 0's
-    ae = torch.load(out / "models" / "autoencoder.pt", weights_only=True)["network"]
+    ae = torch.load(out / "models" / "model_autoencoder.pt", weights_only=True)["network"]
     rank0 = torch.load(out / "autoencoder_rank0.pt", weights_only=True)
     assert all(torch.equal(ae[k], rank0[k]) for k in ae)
     # TensorBoard events come from one process only (rank 0)
@@ -693,8 +699,8 @@ def test_interrupted_training_resumes(tmp_path, shared_data):
         wf.run()
         assert seen == list(range(crash_epoch + 1, planned + 1)), (run_id, seen)
         assert trainer.state.epoch == planned
-    assert (tmp_path / "out" / "models" / "autoencoder.pt").is_file()
-    assert (tmp_path / "out" / "models" / "diffusion.pt").is_file()
+    assert (tmp_path / "out" / "models" / "model_autoencoder.pt").is_file()
+    assert (tmp_path / "out" / "models" / "model.pt").is_file()
 
 
 @pytest.mark.slow

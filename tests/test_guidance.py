@@ -4,8 +4,8 @@ import pytest
 import torch
 from monai.networks.schedulers import DDIMScheduler, DDPMScheduler
 
+from monai_igg.engines.common import EMAModel
 from monai_igg.networks.diffusion import LatentGeodesicDiffusion
-from monai_igg.networks.ema import ExponentialMovingAverage
 from monai_igg.networks.guidance import dual_guidance, guided_noise
 from monai_igg.networks.schedulers import StridedDDIMScheduler, build_scheduler, set_inference_timesteps
 from monai_igg.networks.text import TextEmbedding
@@ -101,7 +101,7 @@ def test_schedulers_and_timesteps():
 
 def test_ema_average_buffers_and_state():
     net = tiny()
-    ema = ExponentialMovingAverage(net, decay=0.9, warmup=False)
+    ema = EMAModel(net, decay=0.9, warmup=False)
     before = {k: v.clone() for k, v in ema.module.state_dict().items()}
     with torch.no_grad():
         for p in net.parameters():
@@ -115,11 +115,24 @@ def test_ema_average_buffers_and_state():
     assert not any(p.requires_grad for p in ema.module.parameters())
     ema.train()
     assert not ema.module.training
-    other = ExponentialMovingAverage(tiny(), decay=0.9)
+    other = EMAModel(tiny(), decay=0.9)
     other.load_state_dict(ema.state_dict())
-    assert int(other.num_updates) == 1
+    assert other.num_updates == 1
     assert torch.equal(dict(other.module.named_parameters())[p_name], dict(ema.module.named_parameters())[p_name])
-    warm = ExponentialMovingAverage(net, decay=0.999)
+    # a checkpoint of the former ExponentialMovingAverage (num_updates / num_calls) loads with its count
+    legacy = {k: v for k, v in ema.state_dict().items() if k != "n_averaged"}
+    legacy.update(num_updates=torch.tensor(5), num_calls=torch.tensor(5))
+    other.load_state_dict(legacy)
+    assert other.num_updates == 5
+    # warm-up: the n-th update (0-based) averages with decay min(d, (1 + n) / (10 + n)), the first one already
+    warm = EMAModel(net, decay=0.999)
     assert warm.current_decay() == pytest.approx(0.1)
+    start = dict(warm.module.named_parameters())[p_name].clone()
+    with torch.no_grad():
+        dict(net.named_parameters())[p_name].add_(2.0)
+    warm.update(net)
+    expected = 0.1 * start + 0.9 * dict(net.named_parameters())[p_name]
+    assert torch.allclose(dict(warm.module.named_parameters())[p_name], expected, atol=1e-6)
+    assert warm.current_decay() == pytest.approx(2 / 11)
     with pytest.raises(ValueError, match="decay"):
-        ExponentialMovingAverage(net, decay=1.0)
+        EMAModel(net, decay=1.0)

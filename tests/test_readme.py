@@ -77,7 +77,7 @@ def test_readme_main_job_runs_from_a_fresh_directory(tmp_path):
     doc = json.loads(datalists[0].read_text())
     assert not Path(doc["training"][0]["source"]).is_absolute()
     assert (datalists[0].parent / doc["training"][0]["source"]).is_file()
-    for rel in ("models/autoencoder.pt", "models/diffusion.pt", "inference/summary.json",
+    for rel in ("models/model_autoencoder.pt", "models/model.pt", "inference/summary.json",
                 "evaluation/report.md", "evaluation/report.json", "evaluation/dose_response.png"):
         assert (out / rel).is_file(), f"the main job did not write {rel}"
     # it ends by saying what it learned and where the report is

@@ -176,15 +176,13 @@ def _p_payload_text_cache(d):
 
 def _p_payload_resume_file(d):
     p = _payload_file(d / "checkpoint_epoch=3.pt")
-    return lambda: build_stage2_trainer(_diffusion(), _latent_dataset(), resume_from=p, progress=False,
-                                        tensorboard=False), p
+    return lambda: build_stage2_trainer(_diffusion(), _latent_dataset(), resume=p, progress=False), p
 
 
 def _p_truncated_resume_file(d):
     _epoch_files(d, [2])
     p = _truncate(d / "checkpoint_epoch=2.pt")
-    return lambda: build_stage2_trainer(_diffusion(), _latent_dataset(), resume_from=p, progress=False,
-                                        tensorboard=False), p
+    return lambda: build_stage2_trainer(_diffusion(), _latent_dataset(), resume=p, progress=False), p
 
 
 def _p_zero_templates_datalist(d):
@@ -277,8 +275,8 @@ PROBES = [
     ("pickle payload -> LatentDataset.load", _p_payload_latent_cache, "clear error"),
     ("pickle payload -> precomputed text embeddings", _p_payload_text_embeddings, "clear error"),
     ("pickle payload -> text-encoder cache_file", _p_payload_text_cache, "clear error"),
-    ("pickle payload -> stage-2 resume_from file", _p_payload_resume_file, "clear error"),
-    ("truncated stage-2 resume_from file", _p_truncated_resume_file, "clear error"),
+    ("pickle payload -> stage-2 resume file", _p_payload_resume_file, "clear error"),
+    ("truncated stage-2 resume file", _p_truncated_resume_file, "clear error"),
     ("inference datalist with zero templates", _p_zero_templates_datalist, "clear error"),
     ("inference items cut to zero by max_items", _p_zero_templates_max_items, "clear error"),
     ("evaluate datalist with zero pairs", _p_zero_pairs_evaluate, "clear error"),
@@ -400,8 +398,8 @@ def _train(stage: str, ckpt_dir: Path, resume: bool) -> tuple[int, dict]:
         ds = _latent_dataset()
         net.fit_normalization(ds.latents, ds.templates)
         trainer = build_stage2_trainer(net, DataLoader(ds, batch_size=2, shuffle=False), max_epochs=4, lr=1e-2,
-                                       output_dir=ckpt_dir, save_interval=1, n_saved=1, tensorboard=False,
-                                       progress=False, resume_from=ckpt_dir if resume else None)
+                                       checkpoint_dir=ckpt_dir, checkpoint_interval=1, n_saved=1, progress=False,
+                                       resume=resume)
 
         def weights():
             ema = {"ema." + k: v for k, v in trainer.ema.state_dict().items() if torch.is_tensor(v)}

@@ -42,7 +42,7 @@ def _record(trainer):
     log = []
     trainer.add_event_handler(
         Events.ITERATION_COMPLETED,
-        lambda e: log.append((e.state.stage, {k: float(v) for k, v in e.state.output.items()})),
+        lambda e: log.append((e.state.stage, {k: float(v) for k, v in e.state.output[0].items()})),
     )
     return log
 

@@ -1,6 +1,8 @@
 """Stage 2 end to end on CPU: stage-1 training, latents computed once (and cached), stage-2 training with
 MONAI handlers, validation by sampling, checkpoint / resume, and sampling from the result."""
 
+import math
+
 import pytest
 import torch
 from ignite.engine import Events
@@ -56,9 +58,10 @@ def trained(tmp_path_factory):
     net = LatentGeodesicDiffusion(2, 4, 5, (8, 8), S, text_embed_dim=6, cross_attention_dim=16,
                                   covariates=DEFAULT_COVARIATES, channels=(16, 16), attention_levels=(False, True),
                                   num_head_channels=8, norm_num_groups=8, num_train_timesteps=50)
-    trainer = build_stage2_trainer(net, ds, autoencoder=ae, val_data=ds.subset([0, 1]), max_epochs=2, batch_size=3,
-                                   lr=1e-3, output_dir=root / "ckpt", save_interval=1, val_interval=2,
-                                   val_num_inference_steps=3, progress=False)
+    trainer = build_stage2_trainer(net, ds, autoencoder=ae, val_loader=ds.subset([0, 1]), max_epochs=2, batch_size=3,
+                                   lr=1e-3, checkpoint_dir=root / "ckpt", checkpoint_interval=1, n_saved=2,
+                                   tensorboard_dir=root / "ckpt" / "tb", val_interval=2, val_num_inference_steps=3,
+                                   progress=False)
     trainer.run()
     return {"root": root, "data": data, "ae": ae, "te": te, "ds": ds, "trainer": trainer}
 
@@ -96,7 +99,7 @@ def test_latents_are_computed_once_and_cached(trained):
 def test_training_validation_and_checkpoints(trained):
     trainer, root = trained["trainer"], trained["root"]
     assert trainer.state.epoch == 2 and trainer.state.iteration == 4
-    assert torch.isfinite(trainer.state.output["loss"])
+    assert math.isfinite(float(trainer.state.output[0]["loss"]))  # decollated: the loss of every item
     metrics = trainer.evaluator.state.metrics
     assert set(metrics) == {"val_ssim", "val_folding"} and -1.0 <= metrics["val_ssim"] <= 1.0
     assert metrics["val_folding"] == 0.0
@@ -113,7 +116,7 @@ def test_resume_restores_state(trained):
     root = trained["root"]
     saved = torch.load(root / "ckpt" / "checkpoint_epoch=2.pt", weights_only=True)
     net = LatentGeodesicDiffusion.from_config(saved["config"])
-    trainer = build_stage2_trainer(net, trained["ds"], max_epochs=3, batch_size=3, resume_from=root / "ckpt",
+    trainer = build_stage2_trainer(net, trained["ds"], max_epochs=3, batch_size=3, resume=root / "ckpt",
                                    progress=False)
     seen = {}
 
@@ -152,15 +155,24 @@ def test_v_prediction_training_and_scheduler_checks(trained):
     net.fit_normalization(ds.latents, ds.templates)
     trainer = build_stage2_trainer(net, DataLoader(ds, batch_size=6, shuffle=False), max_epochs=1, progress=False)
     seen = {}
+    add_noise = trainer.noise_scheduler.add_noise  # the inferer noises with the trainer's scheduler
+
+    def _spy(**kwargs):
+        seen["noisy"] = add_noise(**kwargs)
+        return seen["noisy"]
+
+    trainer.noise_scheduler.add_noise = _spy
 
     @trainer.on(Events.ITERATION_COMPLETED)
     def _grab(engine):
-        seen["label"], seen["noisy"] = engine.state.output["label"], engine.state.output["image"]
+        out = engine.state.output  # decollated: one dict per item
+        seen["label"], seen["clean"] = torch.stack([o["label"] for o in out]), torch.stack([o["image"] for o in out])
 
     trainer.run()
     # target v = sqrt(a) eps - sqrt(1-a) z0 and input x = sqrt(a) z0 + sqrt(1-a) eps give z0 = c x - s v with
     # c = sqrt(a), s = sqrt(1-a): per sample, least squares finds (c, s) with c^2 + s^2 = 1 and no residual
     z0 = net.normalize(ds.latents)
+    torch.testing.assert_close(seen["clean"], z0)  # the inputs of MONAI's iteration are the normalised latents
     assert trainer.noise_scheduler.prediction_type == "v_prediction"
     for i in range(6):
         a = torch.stack([seen["noisy"][i].flatten(), -seen["label"][i].flatten()], 1)

@@ -4,15 +4,16 @@ cannot express directly, for the training run ids.
 - **data**: :func:`simulated_dataset_dir` generates the embedded simulated cohort (brain or plant) on demand
   into a cache folder and returns it; :func:`split_dataset` builds a
   :class:`~monai_igg.data.LongitudinalDataset` of one split (``None`` for an absent split);
-- **training**: :func:`autoencoder_trainer` (stage 1, with ``max_epochs`` and a resume folder that is
-  independent of the checkpoint folder, so that ranks > 0 resume without saving),
-  :func:`latent_dataset` and :func:`diffusion_trainer` (stage 2), :func:`export_autoencoder` /
-  :func:`export_diffusion` (the ``models/*.pt`` files used by inference).
+- **training**: the configs build the trainers with :func:`monai_igg.engines.stage1.build_stage1_trainer` and
+  :func:`monai_igg.engines.stage2.build_stage2_trainer` directly; here are :func:`latent_dataset` (stage 2's
+  latents, rank 0 first), :class:`FollowTracking` (experiment tracking of stage 2 like MONAI's
+  ``--tracking`` gives stage 1) and :func:`export_autoencoder` / :func:`export_diffusion` (the ``models/*.pt``
+  files used by inference).
 
 The rest lives by concern: :mod:`monai_igg.engines.checks` (pre-flight checks),
 :mod:`monai_igg.engines.distributed` (multi-GPU helpers), :mod:`monai_igg.engines.inference` (inferer,
-dataset, writer) and :mod:`monai_igg.evaluation` (the evaluators and the report). Their names stay
-importable from here for configs written against earlier versions.
+dataset, writer); their names stay importable from here for configs written against earlier versions. The
+evaluators and the report are :mod:`monai_igg.evaluation`'s (which builds on the engines, not the reverse).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from monai.config import PathLike
 from torch import nn
 
 from monai_igg.engines.checks import check_datalist, check_files_exist, check_output_dir  # noqa: F401
+from monai_igg.engines.common import unwrap_network
 from monai_igg.engines.distributed import (  # noqa: F401
     destroy_distributed,
     distributed_device,
@@ -44,21 +46,12 @@ from monai_igg.engines.inference import (  # noqa: F401
     inference_items,
     list_collate,
 )
-from monai_igg.evaluation import (  # noqa: F401
-    evaluate_dose_response,
-    evaluate_igg,
-    print_report_summary,
-    region_expansion,
-    report_summary,
-    spearman,
-)
 
 __all__ = [
     "simulated_dataset_dir",
     "split_dataset",
-    "autoencoder_trainer",
     "latent_dataset",
-    "diffusion_trainer",
+    "FollowTracking",
     "last_checkpoint",
     "export_autoencoder",
     "export_diffusion",
@@ -138,91 +131,6 @@ def last_checkpoint(directory: PathLike | None) -> str | None:
     return None if found is None else str(found)
 
 
-def autoencoder_trainer(
-    network: nn.Module,
-    train_loader: Any,
-    schedule: Sequence[Sequence[Any]],
-    max_epochs: int | None = None,
-    device: Any = "cpu",
-    val_loader: Any = None,
-    checkpoint_dir: PathLike | None = None,
-    resume_dir: PathLike | None = None,
-    resume: bool = True,
-    tensorboard_dir: PathLike | None = None,
-    progress: bool = True,
-    **kwargs: Any,
-):
-    """The stage-1 trainer of :func:`monai_igg.engines.stage1.build_stage1_trainer` for bundle configs.
-
-    Args:
-        network: the :class:`~monai_igg.networks.autoencoder.NeurEPDiffAutoencoder` (may be DDP-wrapped).
-        train_loader: loader of ``source`` / ``target`` batches.
-        schedule: ``[[stage, epochs], ...]`` (paper: autoencoder, propagator, joint, 2000 epochs each).
-        max_epochs: total epochs (the MONAI property ``train#trainer#max_epochs``); None: the schedule's
-            total. Fewer epochs cut the schedule; more continue its last stage.
-        device: torch device.
-        val_loader: optional validation loader.
-        checkpoint_dir: where checkpoints are *written* (None: not written, e.g. on ranks > 0).
-        resume_dir: where the newest ``*epoch=N.pt`` is *read* from at start (default ``checkpoint_dir``).
-        resume: resume from that checkpoint when there is one.
-        tensorboard_dir: TensorBoard folder (None: none).
-        progress: progress bar.
-        kwargs: further :func:`build_stage1_trainer` arguments (loss weights, lr, intervals, ...).
-
-    Returns:
-        the :class:`~monai_igg.engines.stage1.Stage1Trainer`.
-
-    Raises:
-        ValueError: ``max_epochs < 1`` or an invalid schedule.
-    """
-    from monai.handlers import CheckpointLoader
-
-    from monai_igg.engines.stage1 import ModelConfig, build_stage1_trainer
-
-    schedule = [list(s) for s in schedule]
-    if max_epochs is not None and (isinstance(max_epochs, bool) or int(max_epochs) < 1):
-        raise ValueError(f"max_epochs must be an integer >= 1, got {max_epochs!r}.")
-    resume_dir = checkpoint_dir if resume_dir is None else resume_dir
-    own_resume = resume and checkpoint_dir is not None and Path(resume_dir) == Path(checkpoint_dir)
-    trainer = build_stage1_trainer(
-        network,
-        train_loader,
-        device=device,
-        schedule=schedule,
-        val_loader=val_loader,
-        checkpoint_dir=checkpoint_dir,
-        resume=own_resume,
-        tensorboard_dir=tensorboard_dir,
-        progress=progress,
-        **kwargs,
-    )
-    if resume and not own_resume and resume_dir is not None:
-        # a rank > 0 of a multi-GPU run: resume like rank 0, without a CheckpointSaver
-        found = last_checkpoint(resume_dir)
-        if found is not None:
-            net = _core(network)
-            load = {
-                "config": ModelConfig(net),
-                "network": net,
-                "optimizer": trainer.optimizer,
-                "trainer": trainer,
-            }
-            CheckpointLoader(load_path=found, load_dict=load, map_location=device).attach(trainer)
-    if max_epochs is not None:
-        # the trainer's epoch counter, hence the end of the run (checkpoints store it; the loader keeps ours)
-        trainer.state.max_epochs = int(max_epochs)
-    return trainer
-
-
-def _core(network: nn.Module) -> nn.Module:
-    """The module inside a (Distributed)DataParallel wrapper, or ``network`` itself."""
-    return (
-        network.module
-        if isinstance(network, (nn.DataParallel, nn.parallel.DistributedDataParallel))
-        else network
-    )
-
-
 def _rank_zero_save(obj: Any, path: PathLike) -> str:
     from monai_igg.engines.checkpoint import atomic_torch_save
 
@@ -239,7 +147,7 @@ def export_autoencoder(network: Any, path: PathLike) -> str:
 
     The file is what :func:`monai_igg.engines.stage1.load_autoencoder` reads.
     """
-    net = _core(getattr(network, "network", network))
+    net = unwrap_network(getattr(network, "network", network))
     state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
     return _rank_zero_save({"config": dict(net.config), "network": state}, path)
 
@@ -249,7 +157,7 @@ def export_diffusion(trainer: Any, path: PathLike, use_ema: bool = True) -> str:
 
     The file is what :func:`monai_igg.engines.stage2.load_diffusion` reads.
     """
-    core = _core(trainer.network)
+    core = unwrap_network(trainer.network)
     src = trainer.ema.module if (use_ema and getattr(trainer, "ema", None) is not None) else core
     state = {k: v.detach().cpu() for k, v in src.state_dict().items()}
     return _rank_zero_save({"config": dict(core.config), "network": state}, path)
@@ -296,56 +204,36 @@ def latent_dataset(
     )
 
 
-def diffusion_trainer(
-    network: nn.Module,
-    train_loader: Any,
-    train_data: Any,
-    autoencoder: nn.Module | None = None,
-    val_data: Any = None,
-    device: Any = "cpu",
-    max_epochs: int = 6000,
-    output_dir: PathLike | None = None,
-    resume_dir: PathLike | None = None,
-    resume: bool = True,
-    **kwargs: Any,
-):
-    """The stage-2 trainer of :func:`monai_igg.engines.stage2.build_stage2_trainer` for bundle configs.
+class FollowTracking:
+    """Experiment tracking of stage 2 like the one MONAI's ``--tracking`` adds to stage 1.
+
+    ``python -m monai.bundle run ... --tracking mlflow`` appends an ``MLFlowHandler`` to ``train#handlers`` only
+    (``monai.bundle.utils.DEFAULT_MLFLOW_SETTINGS``). ``diffusion#handlers`` holds this handler with
+    ``@train#handlers``, so that the same flag tracks stage 2: for every ``MLFlowHandler`` there it attaches a new
+    one with the same tracking URI and experiment, in a run of its own (``run_name``, or ``<name>_<run_name>``).
+    Without tracking it attaches nothing.
 
     Args:
-        network: the :class:`~monai_igg.networks.diffusion.LatentGeodesicDiffusion` (may be DDP-wrapped).
-        train_loader: loader of the training :class:`LatentDataset` (a ``DistributedSampler`` under DDP).
-        train_data: that :class:`LatentDataset`; its latents fit the network's normalisation.
-        autoencoder: the frozen stage-1 model (for validation by sampling).
-        val_data: validation :class:`LatentDataset` or None.
-        device, max_epochs: as for ``SupervisedTrainer`` (paper: 6000 epochs).
-        output_dir: checkpoints and TensorBoard are written there (None: nothing, e.g. on ranks > 0).
-        resume_dir: folder whose newest checkpoint is restored at start (default ``output_dir``).
-        resume: resume when there is such a checkpoint.
-        kwargs: further :func:`build_stage2_trainer` arguments (lr, EMA decay, intervals, ...).
-
-    Returns:
-        the :class:`~monai_igg.engines.stage2.Stage2Trainer` (``.ema``, ``.evaluator``).
+        handlers: the stage-1 handlers (None: none).
+        run_name: name of the stage-2 run.
+        tag_name: the loss tag.
     """
-    from monai_igg.engines.stage2 import build_stage2_trainer
 
-    core = _core(network)
-    core.to(device)
-    if not bool(core.normalization_fitted):
-        core.fit_normalization(
-            train_data.latents.to(device), train_data.templates.to(device),
-            covariates=None if train_data.covariates is None else train_data.covariates.to(device),
-        )
-    resume_dir = output_dir if resume_dir is None else resume_dir
-    resume_from = last_checkpoint(resume_dir) if resume else None
-    return build_stage2_trainer(
-        network,
-        train_loader,
-        autoencoder=autoencoder,
-        val_data=val_data,
-        device=device,
-        max_epochs=max_epochs,
-        output_dir=output_dir,
-        resume_from=resume_from,
-        fit_normalization=False,
-        **kwargs,
-    )
+    def __init__(self, handlers: Sequence[Any] | None, run_name: str = "diffusion",
+                 tag_name: str = "train_loss") -> None:
+        from monai.handlers import MLFlowHandler, from_engine
+
+        self.handlers = []
+        for h in handlers or ():
+            if not isinstance(h, MLFlowHandler):
+                continue
+            self.handlers.append(MLFlowHandler(
+                tracking_uri=getattr(h, "tracking_uri", None), experiment_name=h.experiment_name,
+                run_name=f"{h.run_name}_{run_name}" if h.run_name else run_name, iteration_log=h.iteration_log,
+                epoch_log=h.epoch_log, tag_name=tag_name, output_transform=from_engine(["loss"], first=True),
+                close_on_complete=True,
+            ))
+
+    def attach(self, engine: Any) -> None:
+        for h in self.handlers:
+            h.attach(engine)

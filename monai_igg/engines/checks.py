@@ -1,7 +1,8 @@
 """Pre-flight checks that the bundle configs run in ``initialize``: fail before any training, naming the input.
 
-:func:`check_output_dir` (the output folder can be written), :func:`check_files_exist`, and
-:func:`check_datalist` (every file named by every split of a datalist exists).
+:func:`check_output_dir` (the output folder can be written), :func:`check_files_exist`,
+:func:`check_datalist` (every file named by every split of a datalist exists) and
+:func:`check_checkpoint_config` (a weights file was trained with the configuration that built the network).
 """
 
 from __future__ import annotations
@@ -10,8 +11,9 @@ import json
 import logging
 import os
 import uuid
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from monai.config import PathLike
 
@@ -19,6 +21,7 @@ __all__ = [
     "check_output_dir",
     "check_files_exist",
     "check_datalist",
+    "check_checkpoint_config",
 ]
 
 logger = logging.getLogger(__name__)
@@ -99,4 +102,43 @@ def check_datalist(
         entries = load_longitudinal_datalist(path, data_list_key=key, task=task, check_files=True)
         if key in required_keys and not entries:
             raise ValueError(f"datalist '{path}': the {key!r} list is empty.")
+    return str(path)
+
+
+def check_checkpoint_config(path: PathLike, network: Any, name: str = "network_def") -> str:
+    """Check that the ``config`` stored in a weights file equals the ``config`` of the network built to load it.
+
+    The bundles build their networks from config values (``network_def``, ``autoencoder_def``) and load the
+    weights with MONAI's ``CheckpointLoader``; a file trained with other values (e.g. with ``quick.json``)
+    would fail there with a list of tensor shapes. This check names the values that differ instead.
+
+    Args:
+        path: a file written by :func:`monai_igg.engines.bundle.export_autoencoder` /
+            :func:`~monai_igg.engines.bundle.export_diffusion` (``{"config", "network"}``).
+        network: the network built from the bundle config (it has a ``config`` dict).
+        name: the config key of ``network``, for the message.
+
+    Returns:
+        ``str(path)``.
+
+    Raises:
+        ValueError: the file has no ``config`` entry, or its values differ from the network's (the message
+            names the file and every differing key with both values).
+    """
+    from monai_igg.engines.checkpoint import load_checkpoint_file
+
+    state = load_checkpoint_file(path, map_location="cpu", kind=f"{name} weights")
+    saved = state.get("config")
+    if not isinstance(saved, Mapping):
+        raise ValueError(f"'{path}' has no 'config' entry: it was not written by the bundle's training.")
+    built = dict(network.config)
+    keys = sorted(set(saved) | set(built))
+    diff = [f"{k}: file {saved.get(k)!r}, config {built.get(k)!r}" for k in keys if saved.get(k) != built.get(k)]
+    if diff:
+        raise ValueError(
+            f"the weights in '{path}' were trained with other {name} values than the config builds ("
+            + "; ".join(diff)
+            + "). Run with the config files they were trained with (for the shipped weights: add quick.json), "
+            "or point --ckpt_dir at weights trained with this config."
+        )
     return str(path)

@@ -18,10 +18,10 @@ from typing import Any
 
 import torch
 from monai.utils import convert_to_tensor
+from torch.optim.swa_utils import AveragedModel
 from tqdm.auto import tqdm
 
 from monai_igg.geodesic import integrate, jacobian_determinant, warp
-from monai_igg.networks.ema import ExponentialMovingAverage
 from monai_igg.networks.guidance import check_guidance_scales, guided_noise
 from monai_igg.networks.schedulers import build_scheduler, set_inference_timesteps
 from monai_igg.networks.text import TextEmbedding, TextEncoder
@@ -125,7 +125,8 @@ class IGGSampler:
     Args:
         autoencoder: the trained NeurEPDiff autoencoder (``decode``, ``latent_shape``, ``num_steps``).
         diffusion: the trained :class:`~monai_igg.networks.diffusion.LatentGeodesicDiffusion`, or its
-            :class:`~monai_igg.networks.ema.ExponentialMovingAverage` (the averaged weights are used).
+            :class:`~monai_igg.engines.common.EMAModel` (a ``torch.optim.swa_utils.AveragedModel``; the averaged
+            weights are used).
         text_encoder: a :class:`~monai_igg.networks.text.TextEncoder`; ``None`` allows only the null text.
         scheduler: a MONAI scheduler; default a ``DDIMScheduler`` matching the diffusion's training
             schedule (``num_train_timesteps``, ``schedule``, ``prediction_type``). A given scheduler's
@@ -157,7 +158,7 @@ class IGGSampler:
                  device: torch.device | str | None = None, progress: bool = True, eta: float = 0.0,
                  clip_latents: float | str | None = "auto", clip_margin: float = 1.25,
                  parse_instructions: bool = True, canonical_instructions: bool = True) -> None:
-        if isinstance(diffusion, ExponentialMovingAverage):
+        if isinstance(diffusion, AveragedModel):
             diffusion = diffusion.module
         self.diffusion = diffusion
         self.autoencoder = autoencoder
