@@ -96,15 +96,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _load_nifti(path: str, name: str):
-    import nibabel as nib
+    from monai.transforms import LoadImage
 
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{name} image not found: {p}")
     try:
-        img = nib.load(str(p))
-        data = np.asarray(img.get_fdata(dtype=np.float32))
-    except Exception as err:  # nibabel raises several types for truncated / corrupt files
+        img = LoadImage(image_only=True, dtype=np.float32)(str(p))  # MONAI's reader, as everywhere else
+        data = np.asarray(img.numpy(), dtype=np.float32)
+    except Exception as err:  # the readers raise several types for truncated / corrupt files
         raise ValueError(f"{name} image {p} could not be read as NIfTI: {err}") from err
     # 2D images are often stored as (X, Y, 1): drop trailing singleton axes, keep 2 or 3 dims.
     while data.ndim > 2 and data.shape[-1] == 1:
@@ -115,7 +115,7 @@ def _load_nifti(path: str, name: str):
         raise ValueError(f"{name} image {p} is empty, shape {data.shape}.")
     if not np.isfinite(data).all():
         raise ValueError(f"{name} image {p} contains {int((~np.isfinite(data)).sum())} NaN/Inf voxels.")
-    return data, img.affine
+    return data, np.asarray(img.affine.numpy(), dtype=np.float64)
 
 
 def _save_nifti(array: np.ndarray, affine: np.ndarray, path: Path) -> None:

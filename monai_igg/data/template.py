@@ -20,7 +20,6 @@ import functools
 from collections.abc import Sequence
 from pathlib import Path
 
-import nibabel as nib
 import numpy as np
 import torch
 from monai.data import MetaTensor
@@ -61,10 +60,12 @@ def template_license() -> str:
 
 @functools.lru_cache(maxsize=16)
 def _read(key: str, spatial_dims: int):
-    img = nib.load(str(template_file(key, spatial_dims)))
-    data = np.asarray(img.dataobj, dtype=np.float32)  # scl_slope maps uint8 to [0, 1]
+    from monai.transforms import LoadImage
+
+    img = LoadImage(image_only=True, dtype=None)(str(template_file(key, spatial_dims)))
+    data = np.asarray(img.numpy(), dtype=np.float32)  # the NIfTI scl_slope maps uint8 to [0, 1]
     data.setflags(write=False)
-    return data, img.affine.copy()
+    return data, np.asarray(img.affine.numpy(), dtype=np.float64)
 
 
 def _normalise_size(size, spatial_dims: int, native: Sequence[int]) -> tuple:
