@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BUNDLES_DIR = ROOT / "bundles"
 BUNDLES = ("igg_brain_mri", "igg_brain_mri_3d", "igg_plant")
 #: bundles that ship trained weights in models/ (the others are trained by the user)
-SHIPS_WEIGHTS = ("igg_brain_mri",)
+SHIPS_WEIGHTS = ("igg_brain_mri", "igg_plant")
 RUN_CONFIGS = {
     "train": ("train.json", "quick.json"),
     "inference": ("inference.json", "quick.json"),

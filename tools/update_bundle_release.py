@@ -20,7 +20,10 @@ from typing import Any
 
 import yaml
 
-__all__ = ["eval_metrics_from_report", "update_large_files", "update_eval_metrics", "readme_metrics", "main"]
+__all__ = [
+    "REPORT_KEYS", "PLANT_REPORT_KEYS", "eval_metrics_from_report", "update_large_files", "update_eval_metrics",
+    "readme_metrics", "main",
+]
 
 #: metadata ``eval_metrics`` key -> (path in report.json, rounding digits)
 REPORT_KEYS: dict[str, tuple[tuple[str, ...], int]] = {
@@ -34,6 +37,17 @@ REPORT_KEYS: dict[str, tuple[tuple[str, ...], int]] = {
     "ssim_mean_sample": (("generation", "ssim_mean_sample"), 3),
     "ssim_template": (("generation", "ssim_template"), 3),
 }
+#: the same for the plant bundle (one growth curve, the plant's foreground area)
+PLANT_REPORT_KEYS: dict[str, tuple[tuple[str, ...], int]] = {
+    "dose_response_spearman": (("dose_response", "groups", "all", "spearman"), 2),
+    "sampled_vs_true_area_spearman": (("generation", "region_response", "spearman_vs_ground_truth"), 2),
+    "area_ratio_mean_absolute_error": (("generation", "region_response", "mean_absolute_error"), 3),
+    "mean_true_area_change": (("generation", "region_response", "mean_true_change"), 3),
+    "fraction_samples_without_folding": (("generation", "fraction_samples_without_folding"), 3),
+    "ssim_mean_sample": (("generation", "ssim_mean_sample"), 3),
+    "ssim_template": (("generation", "ssim_template"), 3),
+}
+_KEYS_BY_TASK = {"brain": REPORT_KEYS, "plant": PLANT_REPORT_KEYS}
 _ROW = re.compile(r"^\| `(?P<key>\w+)` \| (?P<value>[^|]+?) \|")
 
 
@@ -46,9 +60,10 @@ def md5(path: Path) -> str:
 
 
 def eval_metrics_from_report(report: dict[str, Any]) -> dict[str, float]:
-    """The figures of :data:`REPORT_KEYS` from an evaluation report (a missing figure raises ``KeyError``)."""
+    """The figures of :data:`REPORT_KEYS` (:data:`PLANT_REPORT_KEYS` for a plant report) from an evaluation
+    report (a missing figure raises ``KeyError``)."""
     out = {}
-    for key, (path, digits) in REPORT_KEYS.items():
+    for key, (path, digits) in _KEYS_BY_TASK[report.get("task", "brain")].items():
         value: Any = report
         for p in path:
             if not isinstance(value, dict) or p not in value or value[p] is None:
