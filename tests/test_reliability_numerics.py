@@ -211,8 +211,8 @@ CLI_PROBES = {
 @pytest.mark.parametrize("name", list(CLI_PROBES))
 def test_cli_probe(name, dims, tmp_path, capsys, monkeypatch):
     extra, outcome, text = CLI_PROBES[name]
-    if name == "device_cuda_missing" and torch.cuda.is_available():
-        pytest.skip("this probe needs a machine without CUDA")
+    if name == "device_cuda_missing":
+        monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # the probe runs on GPU machines too
     source, target = _write_pair(tmp_path, dims)
     out = tmp_path / "out"
     old_summary = None

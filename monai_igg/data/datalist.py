@@ -481,14 +481,12 @@ def staged_folder(
         check_replaceable_folder(target, owned, name)
         old = None
         if target.exists():
-            old = _unique_folder(target, "old")
+            # a fresh name (uuid), not created: renaming a folder onto a missing path works on every platform
+            old = target.parent / f".{target.name}.old-{uuid.uuid4().hex}"
             try:
-                os.replace(target, old)  # replaces the empty placeholder ``old`` (POSIX)
+                os.rename(target, old)
             except FileNotFoundError:  # another process moved it meanwhile
-                os.rmdir(old)
                 old = None
-            except OSError:  # Windows cannot replace a folder: move it into the placeholder instead
-                old = Path(shutil.move(str(target), str(old / target.name))).parent
         try:
             os.rename(stage, target)
         except OSError:

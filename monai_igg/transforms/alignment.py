@@ -1,15 +1,7 @@
 """Affine pre-alignment to a template: the MONAI transforms ``AffineAlign`` / ``AffineAlignd``.
 
-The SimpleITK registration and resampling routines they call are in
-:mod:`monai_igg.transforms.affine_registration`.
-
-Convention of the stored transform (``meta["igg_affine_to_template"]``): ``T`` maps a physical
-point of the *template* (ITK's fixed image) to the corresponding point of the *source* image
-(ITK's moving image), ``T(x) = A (x - c) + c + t``, in ITK's LPS millimetres. Resampling the
-source onto the template grid evaluates ``source(T(x))`` at every template voxel ``x``; the
-inverse (template space -> source grid) uses ``T^-1``. The same map is also stored as
-homogeneous matrices in RAS world coordinates and in voxel indices (template voxel -> source
-voxel) so it can be reported or applied with other tools.
+The SimpleITK registration and resampling routines they call, and the convention of the stored transform
+(``meta["igg_affine_to_template"]``), are in :mod:`monai_igg.transforms.affine_registration`.
 """
 
 from __future__ import annotations
@@ -24,11 +16,7 @@ from monai.data import MetaTensor
 from monai.transforms import InvertibleTransform, MapTransform
 from monai.utils import convert_to_numpy, ensure_tuple, ensure_tuple_rep
 
-from ._sitk import (
-    array_to_sitk,
-    get_affine,
-    make_like,
-)
+from ._sitk import array_to_sitk, get_affine, make_like
 from .affine_registration import (
     DEFAULT_ALIGN_META_KEY,
     _with_info,  # the stored-alignment record, shared with the routines
@@ -37,25 +25,12 @@ from .affine_registration import (
     invert_template_alignment,
     load_reference,
     register_affine,
-    transform_from_info,
-    transform_points,
 )
 
 # MONAI's converter handles MetaTensor, tensors on any device, arrays and nested sequences
 _to_numpy = functools.partial(convert_to_numpy, wrap_sequence=True)
 
-__all__ = [
-    "DEFAULT_ALIGN_META_KEY",
-    "load_reference",
-    "register_affine",
-    "alignment_info",
-    "transform_from_info",
-    "transform_points",
-    "apply_template_alignment",
-    "invert_template_alignment",
-    "AffineAlign",
-    "AffineAlignd",
-]
+__all__ = ["AffineAlign", "AffineAlignd"]
 
 
 class AffineAlign(InvertibleTransform):

@@ -21,7 +21,8 @@ from monai.transforms import (
 )
 from monai.utils import ensure_tuple
 
-from .alignment import AffineAlignd, load_reference
+from .affine_registration import load_reference
+from .alignment import AffineAlignd
 from .bias_field import N4BiasFieldCorrectiond
 from .checks import CheckFilesExistd, CheckSameShaped, EnsureFinited
 from .skull_strip import AtlasSkullStripd

@@ -24,7 +24,8 @@ from monai.transforms import MapTransform, Transform
 from monai.utils import convert_to_numpy
 
 from ._sitk import get_affine, make_like, resample_channels
-from .alignment import DEFAULT_ALIGN_META_KEY, AffineAlign, load_reference, transform_from_info
+from .affine_registration import DEFAULT_ALIGN_META_KEY, load_reference, transform_from_info
+from .alignment import AffineAlign
 
 # MONAI's converter handles MetaTensor, tensors on any device, arrays and nested sequences
 _to_numpy = functools.partial(convert_to_numpy, wrap_sequence=True)
