@@ -6,10 +6,16 @@ one bare ``rfftn`` + ``irfftn`` round trip of the same field (measured in the sa
 ms per ``integrate``, and the peak resident memory of the case (each case runs in its own
 subprocess, so ``ru_maxrss`` is that case's peak; on CUDA ``max_memory_allocated``).
 
+Band-limited shooting (``method="flash"``) is timed for each ``--modes``: the whole ``shoot`` (band
+RK4 plus the one upsampling of all T + 1 steps) and ``shoot_band`` alone (staying in the band), as
+speed-ups over full-resolution RK4 of the same ``v0`` in the same process, with the relative error
+``|v_1 - v_1^rk4| / |v_1^rk4|`` at t = 1 for ``v0`` itself and for its band-limited part.
+
     python benchmarks/geodesic.py                 # all cases, CPU, float32
     python benchmarks/geodesic.py --cases 2d      # one case
     python benchmarks/geodesic.py --device cuda
     python benchmarks/geodesic.py --threads 1     # stable figures on a shared / loaded machine
+    python benchmarks/geodesic.py --modes 16 32   # FLASH band sizes (modes per axis)
 """
 
 from __future__ import annotations
@@ -45,13 +51,17 @@ def _timeit(fn, device, repeats):
     return best * 1e3
 
 
-def _run_case(name, device_name, repeats, steps, threads, queue):
+def _rel(a, b):
+    return float((a - b).norm() / b.norm())
+
+
+def _run_case(name, device_name, repeats, steps, threads, modes_list, queue):
     import torch
 
     if threads:
         torch.set_num_threads(threads)
 
-    from monai_igg.geodesic import FluidMetric, integrate, shoot
+    from monai_igg.geodesic import FluidMetric, from_band, integrate, shoot, shoot_band, to_band
 
     device = torch.device(device_name)
     shape, batch = CASES[name]
@@ -73,6 +83,26 @@ def _run_case(name, device_name, repeats, steps, threads, queue):
             if device.type == "cuda":
                 out[method]["peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
         vs = shoot(v0, metric, num_steps=steps, method="rk4")
+        out["flash"] = []
+        for modes in modes_list:
+            modes = min([modes, *shape])
+            vh = to_band(v0, modes)
+            ms = _timeit(lambda mo=modes: shoot(v0, metric, num_steps=steps, method="flash", modes=mo), device, repeats)
+            band_ms = _timeit(lambda h=vh: shoot_band(h, metric, shape, num_steps=steps), device, repeats)
+            v_band = from_band(vh, shape)
+            ref_band = shoot(v_band, metric, num_steps=steps, method="rk4")[:, -1]
+            out["flash"].append(
+                {
+                    "modes": modes,
+                    "shoot_ms": ms,
+                    "step_over_fft": ms / steps / out["fft_ms"],
+                    "band_step_over_fft": band_ms / steps / out["fft_ms"],
+                    "speedup": out["rk4"]["shoot_ms"] / ms,
+                    "band_speedup": out["rk4"]["shoot_ms"] / band_ms,
+                    "error": _rel(shoot(v0, metric, steps, "flash", modes=modes)[:, -1], vs[:, -1]),
+                    "error_band_limited_v0": _rel(shoot(v_band, metric, steps, "flash", modes=modes)[:, -1], ref_band),
+                }
+            )
         out["integrate_ms"] = _timeit(lambda: integrate(vs), device, repeats)
         out["integrate_step_over_fft"] = out["integrate_ms"] / steps / out["fft_ms"]
         out["field_mb"] = v0.numel() * v0.element_size() / 2**20
@@ -90,13 +120,17 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
+    parser.add_argument("--modes", nargs="+", type=int, default=[16, 32], help="FLASH modes per axis")
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args(argv)
     ctx = mp.get_context("spawn")
     results = []
     for name in args.cases:
         q = ctx.Queue()
-        p = ctx.Process(target=_run_case, args=(name, args.device, args.repeats, args.steps, args.threads, q))
+        p = ctx.Process(
+            target=_run_case,
+            args=(name, args.device, args.repeats, args.steps, args.threads, args.modes, q),
+        )
         p.start()
         res = q.get()
         p.join()
@@ -112,6 +146,16 @@ def main(argv=None):
             r = res[m]
             print(f"  {m:<11}{r['shoot_ms']:>10.1f}{r['step_ms']:>10.2f}{r['step_over_fft']:>10.2f}")
         print(f"  integrate {res['integrate_ms']:>11.1f} ms   per step / FFT {res['integrate_step_over_fft']:.2f}")
+        print(
+            f"  {'flash':<7}{'modes':>6}{'shoot ms':>10}{'step/FFT':>10}{'band step/FFT':>15}"
+            f"{'x RK4':>8}{'x RK4 band':>12}{'err t=1':>10}{'err band v0':>13}"
+        )
+        for r in res["flash"]:
+            print(
+                f"  {'':<7}{r['modes']:>6}{r['shoot_ms']:>10.1f}{r['step_over_fft']:>10.2f}"
+                f"{r['band_step_over_fft']:>15.3f}{r['speedup']:>8.1f}{r['band_speedup']:>12.1f}"
+                f"{r['error']:>10.2%}{r['error_band_limited_v0']:>13.2%}"
+            )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

@@ -16,6 +16,12 @@ input, or whose path is an existing directory, are refused before anything is wr
 with DetJac <= 0; also under its older name ``folding_fraction``), ``folded_voxels`` and
 ``detjac_min``.
 
+Defaults follow the image: the kernel width ``alpha = 3 max(1, N / 64)^2`` for an ``N``-voxel side, a
+coarse-to-fine pyramid down to 32 voxels, only the Fourier modes of the unknown that the kernel passes,
+L-BFGS stopped on convergence, and ``T = ceil(max|v0| / 0.5)`` time steps (no step moves a particle
+more than half a voxel). A folded result is registered again with more steps and a smoother kernel
+(``--fold-retries``); if it still folds, the run ends with status 3, never as "registered".
+
 Exit status: 0 registered; 3 registered but folded (some DetJac <= 0: the map is not a
 diffeomorphism; outputs are written and a warning names the options to change); 2 bad input or
 option (incl. a registration that diverged to NaN / Inf, with the option that caused it); 1 other
@@ -81,14 +87,38 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument("--out", required=True, help="output directory (created if missing)")
     reg.add_argument("--demo", action="store_true", help="register the built-in demo pair instead of files")
     reg.add_argument("--demo-size", type=_positive_int, default=64, help="size of the demo images (default 64)")
-    reg.add_argument("--alpha", type=_positive_float, default=3.0, help="metric: weight of the Laplacian (default 3)")
-    reg.add_argument("--gamma", type=_positive_float, default=1.0, help="metric: weight of the identity (default 1)")
-    reg.add_argument("--power", type=_positive_float, default=3.0, help="metric: exponent of L (default 3)")
+    reg.add_argument(
+        "--alpha", type=_positive_float, default=None,
+        help="metric: weight of the Laplacian (default: 3 * max(1, max(S) / 64)^2, the kernel follows the image size)",
+    )
+    reg.add_argument("--gamma", type=_positive_float, default=None, help="metric: weight of the identity (default 1)")
+    reg.add_argument("--power", type=_positive_float, default=None, help="metric: exponent of L (default 3)")
     reg.add_argument("--sigma", type=_positive_float, default=0.02, help="image noise level, intensities in [0, 1]")
-    reg.add_argument("--num-steps", type=_positive_int, default=10, help="time steps of the geodesic")
+    reg.add_argument(
+        "--num-steps", type=_positive_int, default=None,
+        help="time steps of the geodesic (default: CFL rule, ceil(max|v0| / courant) in [4, --max-steps])",
+    )
+    reg.add_argument("--courant", type=_positive_float, default=0.5, help="voxels per time step of the CFL rule")
+    reg.add_argument("--max-steps", type=_positive_int, default=64, help="most time steps of the CFL rule")
     reg.add_argument("--method", default="rk4", choices=["euler", "rk4", "lagrangian"], help="shooting method")
-    reg.add_argument("--max-iter", type=_positive_int, default=150, help="optimiser iterations")
-    reg.add_argument("--lr", type=_positive_float, default=0.05, help="Adam learning rate on the whitened v0")
+    reg.add_argument(
+        "--optimizer", default=None, choices=["lbfgs", "adam"],
+        help="optimiser on the whitened v0 (default lbfgs; adam when --lr is given)",
+    )
+    reg.add_argument("--max-iter", type=_positive_int, default=None, help="iterations per level (lbfgs 100, adam 150)")
+    reg.add_argument("--tol", type=_positive_float, default=None, help="convergence: relative energy decrease")
+    reg.add_argument("--lr", type=_positive_float, default=None, help="Adam learning rate on the whitened v0 (0.05)")
+    reg.add_argument(
+        "--levels", type=_positive_int, default=None, help="coarse-to-fine levels (default: halve down to 32 voxels)"
+    )
+    reg.add_argument(
+        "--modes", type=_positive_int, default=None,
+        help="Fourier modes per axis of the unknown (default: those the kernel passes at >= 1 %%)",
+    )
+    reg.add_argument(
+        "--fold-retries", type=int, default=2,
+        help="register a folded result again with more steps / a smoother kernel, at most this often (default 2)",
+    )
     reg.add_argument("--no-normalize", action="store_true", help="keep raw intensities (else joint [0, 1] scaling)")
     reg.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="torch device")
     reg.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -119,6 +149,17 @@ def _load_nifti(path: str, name: str):
 
 
 def _save_nifti(array: np.ndarray, affine: np.ndarray, path: Path) -> None:
+    """A scalar image through the package's one writer (MONAI's ``NibabelWriter``)."""
+    from monai_igg.data.io import save_image
+
+    save_image(np.asarray(array, dtype=np.float32), path, affine)
+
+
+def _save_vector_nifti(array: np.ndarray, affine: np.ndarray, path: Path) -> None:
+    """``v0`` as a plain ``(*S, D)`` NIfTI (components last, voxel units), the CLI's documented layout.
+
+    Written with nibabel: MONAI's writers treat the trailing component axis of a 2D field as a third spatial axis.
+    """
     import nibabel as nib
 
     nib.save(nib.Nifti1Image(np.asarray(array, dtype=np.float32), affine), str(path))
@@ -280,7 +321,15 @@ def _run_register(args) -> dict:
             scale_hi = scale_lo + 1.0
     src = torch.from_numpy((source - scale_lo) / (scale_hi - scale_lo))[None, None].to(device)
     tgt = torch.from_numpy((target - scale_lo) / (scale_hi - scale_lo))[None, None].to(device)
-    metric = FluidMetric(alpha=args.alpha, gamma=args.gamma, power=args.power)
+    metric = None  # the size rule of monai_igg.geodesic.default_metric
+    if any(x is not None for x in (args.alpha, args.gamma, args.power)):
+        metric = FluidMetric(
+            alpha=3.0 if args.alpha is None else args.alpha,
+            gamma=1.0 if args.gamma is None else args.gamma,
+            power=3.0 if args.power is None else args.power,
+        )
+    if args.fold_retries < 0:
+        raise ValueError(f"--fold-retries must be >= 0, got {args.fold_retries}")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", EnergyDriftWarning)
         res = register(
@@ -292,9 +341,16 @@ def _run_register(args) -> dict:
             max_iter=args.max_iter,
             method=args.method,
             lr=args.lr,
+            tol=args.tol,
+            optimizer=args.optimizer,
+            levels=args.levels,
+            modes=args.modes,
+            courant=args.courant,
+            max_steps=args.max_steps,
+            fold_retries=args.fold_retries,
             progress=not args.quiet,
         )
-    notes = []
+    notes = [f"folded result registered again: {r}" for r in res.retries]
     for w in caught:  # the diverged-integration warning becomes a summary entry; others go out as usual
         if issubclass(w.category, EnergyDriftWarning):
             notes.append(str(w.message))
@@ -310,8 +366,8 @@ def _run_register(args) -> dict:
     if folded_voxels:
         notes.append(
             f"{100 * folded_fraction:.2f} % of the voxels are folded (DetJac <= 0, min {float(detjac.min()):.3g}): "
-            "phi_1 is not a diffeomorphism; use a smoother metric (larger --alpha / --power), a larger --sigma "
-            "or more --num-steps."
+            "phi_1 is not a diffeomorphism; use a smoother metric (larger --alpha / --power), a larger --sigma, "
+            "more --num-steps (or a smaller --courant) or more --fold-retries."
         )
     before = float(((src - tgt) ** 2).sum())
     summary = {
@@ -319,7 +375,7 @@ def _run_register(args) -> dict:
         "source": "demo" if args.demo else str(args.source),
         "target": "demo" if args.demo else str(args.target),
         "shape": list(source.shape),
-        "iterations": len(res.loss_history),
+        "iterations": sum(res.iterations),
         "energy_v0": float(res.energy[0]),
         "image_error_before": before,
         "image_error_after": float(res.image_error[0]),
@@ -330,18 +386,24 @@ def _run_register(args) -> dict:
         "folded_voxels": folded_voxels,
         "folding_fraction": folded_fraction,  # the name of the first releases, kept for existing readers
         "warnings": notes,
-        "metric": metric.config(),
+        "metric": res.metric.config(),
         "sigma": args.sigma,
         "lr": args.lr,
-        "num_steps": args.num_steps,
+        "num_steps": res.num_steps,
         "method": args.method,
+        "optimizer": args.optimizer or ("adam" if args.lr is not None else "lbfgs"),
+        "levels": len(res.iterations) - len(res.retries),
+        "modes": list(res.modes),
+        "iterations_per_level": res.iterations,
+        "converged": res.converged,
+        "fold_retries": res.retries,
     }
     if args.demo:
         est = res.v0[0].cpu().numpy()
         summary["v0_relative_error_vs_ground_truth"] = float(np.linalg.norm(est - true_v0) / np.linalg.norm(true_v0))
 
     writers: dict[Path, Callable[[Path], None]] = {
-        paths["v0.nii.gz"]: lambda p: _save_nifti(v0, affine, p),
+        paths["v0.nii.gz"]: lambda p: _save_vector_nifti(v0, affine, p),
         paths["warped.nii.gz"]: lambda p: _save_nifti(warped, affine, p),
         paths["detjac.nii.gz"]: lambda p: _save_nifti(detjac, affine, p),
         paths["overview.png"]: lambda p: _overview_png(source, target, warped, detjac, p),
@@ -379,7 +441,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return EXIT_FOLDED
     except NonFiniteError as err:
         option = _OPTION_OF.get(err.parameter or "")
-        hint = f" [option {option} {getattr(args, err.parameter)}]" if option else ""
+        value = getattr(args, err.parameter, None) if option else None
+        hint = f" [option {option} {'auto' if value is None else value}]" if option else ""
         print(f"error: {_one_line(err)}{hint}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except (ValueError, FileNotFoundError, PermissionError) as err:

@@ -84,3 +84,27 @@ def test_register_bad_input(tmp_path, case, capsys):
     expected = {"missing": "not found", "shape": "(8, 9)", "nan": "NaN", "corrupt": "could not be read"}[case]
     assert expected in err
     assert not (tmp_path / "o" / "v0.nii.gz").exists()
+
+
+def test_register_new_options_and_summary(tmp_path):
+    src, tgt = _pair((24, 24))
+    for name, x in (("s.nii.gz", src), ("t.nii.gz", tgt)):
+        nib.save(nib.Nifti1Image(x.astype(np.float32), np.eye(4)), tmp_path / name)
+    runs = {
+        "defaults": [],
+        "options": ["--optimizer", "adam", "--lr", "0.05", "--levels", "1", "--modes", "9", "--courant", "0.25",
+                    "--max-iter", "40", "--fold-retries", "0"],
+    }
+    for run, extra in runs.items():
+        out = tmp_path / run
+        rc = main(["register", str(tmp_path / "s.nii.gz"), str(tmp_path / "t.nii.gz"), "--out", str(out), "--quiet",
+                   *extra])
+        assert rc == 0
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["status"] == "registered" and summary["folded_voxels"] == 0
+        assert summary["image_error_after"] < 0.5 * summary["image_error_before"]
+        v0 = nib.load(out / "v0.nii.gz").get_fdata()
+        speed = float(np.sqrt((v0**2).sum(-1)).max())
+        courant = 0.25 if run == "options" else 0.5
+        assert summary["num_steps"] == max(4, int(np.ceil(speed / courant - 1e-6)))  # the CFL rule
+    assert summary["optimizer"] == "adam" and summary["modes"] == [9, 9] and summary["levels"] == 1

@@ -220,3 +220,40 @@ def test_float32_and_batch_independence():
 def test_bad_input_raises_value_error(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+@pytest.mark.parametrize("shape", [(12, 10), (6, 7, 8)])
+def test_coadjoint_matches_its_definition_with_jacobians(shape):
+    from monai_igg.geodesic import coadjoint, divergence
+
+    g = torch.Generator().manual_seed(5)
+    v = torch.randn(2, len(shape), *shape, generator=g, dtype=torch.float64)
+    m = torch.randn(2, len(shape), *shape, generator=g, dtype=torch.float64)
+    dv, dm = spatial_gradient(v), spatial_gradient(m)  # [:, i, d] = d_d x_i
+    expected = (dv * m.unsqueeze(2)).sum(1) + (dm * v.unsqueeze(1)).sum(2) + m * divergence(v)
+    assert torch.allclose(coadjoint(v, m), expected, atol=1e-12)
+    # under autograd (another code path for the differences) the values are the same
+    assert torch.allclose(coadjoint(v.requires_grad_(True), m), expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", [(24, 20), (10, 12, 8)])
+def test_fourier_state_integrators_are_textbook_schemes_on_epdiff_rhs(shape):
+    from monai_igg.geodesic import epdiff_rhs
+
+    v0 = smooth_field(shape, 3.0)
+    dt = 1.0 / 4
+    v_euler, v_rk4 = v0, v0
+    for _ in range(4):
+        v_euler = v_euler + dt * epdiff_rhs(v_euler, METRIC)
+        k1 = epdiff_rhs(v_rk4, METRIC)
+        k2 = epdiff_rhs(v_rk4 + 0.5 * dt * k1, METRIC)
+        k3 = epdiff_rhs(v_rk4 + 0.5 * dt * k2, METRIC)
+        k4 = epdiff_rhs(v_rk4 + dt * k3, METRIC)
+        v_rk4 = v_rk4 + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    assert rel(shoot(v0, METRIC, 4, "euler")[:, -1], v_euler) < 1e-12
+    assert rel(shoot(v0, METRIC, 4, "rk4")[:, -1], v_rk4) < 1e-12
+    # and the right-hand side is -K ad*_v (L v)
+    from monai_igg.geodesic import coadjoint
+
+    expected = -METRIC.velocity(coadjoint(v0, METRIC.momentum(v0)))
+    assert torch.allclose(epdiff_rhs(v0, METRIC), expected, atol=1e-12 * float(expected.abs().max()))

@@ -1,4 +1,5 @@
-"""The geodesic core of monai-igg: Fourier metric, EPDiff shooting, flows, warping, Jacobians, LDDMM.
+"""The geodesic core of monai-igg: Fourier metric, EPDiff shooting (full resolution and band-limited),
+flows, warping, Jacobians, LDDMM.
 
 Pure PyTorch (no learning); 2D and 3D; batched, differentiable, device and dtype agnostic.
 One boundary model throughout: the periodic torus with unit voxel spacing.
@@ -6,11 +7,13 @@ One boundary model throughout: the periodic torus with unit voxel spacing.
 
 from ._checks import EnergyDriftWarning, NonFiniteError
 from .differential import divergence, jacobian_determinant, jacobian_matrix, spatial_gradient
-from .epdiff import ENERGY_DRIFT_LIMIT, SHOOTING_METHODS, coadjoint, epdiff_rhs, shoot
+from .epdiff import BAND_SHOOTING_METHODS, ENERGY_DRIFT_LIMIT, SHOOTING_METHODS, coadjoint, epdiff_rhs, shoot
+from .flash import band_energy, from_band, shoot_band, to_band
 from .flow import integrate
 from .interpolation import compose, sample_periodic, warp
-from .lddmm import RegistrationResult, register, registration_energy
+from .lddmm import OPTIMIZERS, RegistrationResult, register, registration_energy
 from .metric import FluidMetric
+from .registration_schedule import cfl_num_steps, default_levels, default_metric, default_modes
 from .spectral import fourier_upsample, metric_symbol
 
 __all__ = [
@@ -21,6 +24,11 @@ __all__ = [
     "epdiff_rhs",
     "coadjoint",
     "SHOOTING_METHODS",
+    "BAND_SHOOTING_METHODS",
+    "to_band",
+    "from_band",
+    "shoot_band",
+    "band_energy",
     "integrate",
     "warp",
     "compose",
@@ -32,6 +40,11 @@ __all__ = [
     "register",
     "RegistrationResult",
     "registration_energy",
+    "OPTIMIZERS",
+    "cfl_num_steps",
+    "default_metric",
+    "default_levels",
+    "default_modes",
     "NonFiniteError",
     "EnergyDriftWarning",
     "ENERGY_DRIFT_LIMIT",

@@ -14,7 +14,25 @@ __all__ = ["spatial_gradient", "divergence", "jacobian_matrix", "jacobian_determ
 
 
 def _central_difference(x: torch.Tensor, axis: int) -> torch.Tensor:
-    return 0.5 * (torch.roll(x, shifts=-1, dims=axis) - torch.roll(x, shifts=1, dims=axis))
+    return 0.5 * _wrapped_difference(x, axis)
+
+
+def _wrapped_difference(x: torch.Tensor, axis: int) -> torch.Tensor:
+    """``x[i + 1] - x[i - 1]`` along ``axis`` with wrap-around: twice the central difference.
+
+    Without autograd the difference is written straight into one output (the interior and the two
+    wrapped slabs), instead of materialising two rolled copies: the EPDiff step is memory bound,
+    and this halves its traffic. Under autograd (``out=`` does not record), the rolled form; both
+    give bit-identical values.
+    """
+    n = x.shape[axis]
+    if n < 3 or (x.requires_grad and torch.is_grad_enabled()):
+        return torch.roll(x, shifts=-1, dims=axis) - torch.roll(x, shifts=1, dims=axis)
+    out = torch.empty_like(x)
+    torch.sub(x.narrow(axis, 2, n - 2), x.narrow(axis, 0, n - 2), out=out.narrow(axis, 1, n - 2))
+    torch.sub(x.narrow(axis, 1, 1), x.narrow(axis, n - 1, 1), out=out.narrow(axis, 0, 1))
+    torch.sub(x.narrow(axis, 0, 1), x.narrow(axis, n - 2, 1), out=out.narrow(axis, n - 1, 1))
+    return out
 
 
 def spatial_gradient(x: torch.Tensor) -> torch.Tensor:

@@ -1,6 +1,6 @@
 """EPDiff geodesic shooting: ``dv/dt = -K[(Dv)^T m + (Dm) v + m div v]``, ``m = L v``.
 
-Three integrators of the same equation:
+Four integrators of the same equation:
 
 - ``"euler"``: forward Euler on ``v`` (the paper's numerical reference); first order.
 - ``"rk4"``: classical Runge-Kutta on ``v``; fourth order in time, the accurate default.
@@ -8,6 +8,9 @@ Three integrators of the same equation:
   ``m_t(x) = |det D psi(x)| D psi(x)^T m_0(psi(x))`` with ``psi = phi_t^-1``; ``psi`` advances by
   a midpoint (second-order) semi-Lagrangian step. Conserves momentum structurally; costs two
   interpolations per step.
+- ``"flash"``: band-limited (FLASH) RK4 on the lowest ``modes`` Fourier modes of ``v0``
+  (:mod:`~monai_igg.geodesic.flash`); spectral derivatives, dealiased products, the metric's symbol
+  on the band. The step cost depends on ``modes`` only; the band is brought to full resolution once.
 
 A geodesic that leaves the floating-point range is an error (:class:`NonFiniteError`, naming
 ``num_steps`` and ``v0``), never a silent NaN: an explicit integrator whose step ``dt = 1 / T`` is too
@@ -20,17 +23,21 @@ float32 and returned in their own dtype.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 
 import torch
 
 from ._checks import EnergyDriftWarning, NonFiniteError, check_vector_field, compute_dtype
-from .differential import _central_difference, jacobian_determinant, jacobian_matrix
+from .differential import _wrapped_difference, jacobian_determinant, jacobian_matrix
+from .flash import _from_band, band_modes, shoot_band, to_band
 from .interpolation import _identity_grid, sample_periodic
 from .metric import FluidMetric
 
-__all__ = ["epdiff_rhs", "coadjoint", "shoot", "SHOOTING_METHODS", "ENERGY_DRIFT_LIMIT"]
+__all__ = ["epdiff_rhs", "coadjoint", "shoot", "SHOOTING_METHODS", "BAND_SHOOTING_METHODS", "ENERGY_DRIFT_LIMIT"]
 
+# The full-resolution integrators; ``shoot`` also accepts the band-limited ones, which need ``modes``.
 SHOOTING_METHODS = ("euler", "rk4", "lagrangian")
+BAND_SHOOTING_METHODS = ("flash",)
 
 # The three integrators conserve (L v, v) to a few percent on fields they resolve, and still to a
 # factor ~3 on very rough fields with a weak metric; every diverged run measured was off by > 10^3.
@@ -47,18 +54,29 @@ def coadjoint(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     Returns:
         tensor ``(B, D, *S)``.
     """
+    return 0.5 * _coadjoint_doubled(v, m)
+
+
+def _coadjoint_doubled(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """``2 ad*_v m``: every term holds one central difference, whose 1/2 the callers fold into ``K``."""
     dims = v.shape[1]
     transpose_term = []  # [(Dv)^T m]_d = sum_j d_d v_j m_j
-    advection = torch.zeros_like(m)  # [(Dm) v]_i = sum_d d_d m_i v_d
-    div = torch.zeros_like(v[:, :1])
-    # One axis at a time: never materialise the (B, D, D, *S) Jacobians (memory and passes).
+    advection = None  # [(Dm) v]_i = sum_d d_d m_i v_d
+    div = None
+    # One axis at a time: never materialise the (B, D, D, *S) Jacobians (memory and passes). The
+    # in-place accumulations write into fresh temporaries that no backward pass reads.
     for d in range(dims):
-        dv_d = _central_difference(v, 2 + d)
-        dm_d = _central_difference(m, 2 + d)
-        transpose_term.append((dv_d * m).sum(1, keepdim=True))
-        advection = advection + dm_d * v[:, d : d + 1]
-        div = div + dv_d[:, d : d + 1]
-    return torch.cat(transpose_term, dim=1) + advection + m * div
+        dv_d = _wrapped_difference(v, 2 + d)
+        dm_d = _wrapped_difference(m, 2 + d)
+        t = dv_d[:, :1] * m[:, :1]
+        for j in range(1, dims):
+            t = t.addcmul_(dv_d[:, j : j + 1], m[:, j : j + 1])
+        transpose_term.append(t)
+        advection = dm_d * v[:, d : d + 1] if advection is None else advection.addcmul_(dm_d, v[:, d : d + 1])
+        div = dv_d[:, d : d + 1].clone() if div is None else div.add_(dv_d[:, d : d + 1])
+    for d, t in enumerate(transpose_term):  # into the advection's storage: no concatenated copy
+        advection[:, d : d + 1].add_(t)
+    return advection.addcmul_(m, div)
 
 
 def epdiff_rhs(v: torch.Tensor, metric: FluidMetric) -> torch.Tensor:
@@ -101,7 +119,38 @@ def _max_norm(v: torch.Tensor) -> float:
 
 
 def _rhs(v: torch.Tensor, metric: FluidMetric) -> torch.Tensor:
-    return -metric.apply(coadjoint(v, metric.apply(v, 1.0)), -1.0)
+    if v.numel() == 0:
+        return v.clone()
+    ops = _FourierStep(metric, v)
+    return torch.fft.irfftn(ops.rhs_hat(v, ops.momentum(torch.fft.rfftn(v, dim=ops.dims))), s=ops.shape, dim=ops.dims)
+
+
+class _FourierStep:
+    """The full-resolution EPDiff right-hand side with the state kept as its real FFT ``v_hat``.
+
+    A stage needs ``v`` and ``m = L v`` in space (central differences and products) and returns
+    ``-K ad*_v m`` as a spectrum, so a stage costs one forward FFT (of ``ad*``) and two inverse ones
+    (``v``, ``m``): 1.5 round trips instead of the 2 of applying ``L`` and ``K`` to real fields.
+    """
+
+    def __init__(self, metric: FluidMetric, v0: torch.Tensor) -> None:
+        self.shape = tuple(v0.shape[2:])
+        self.dims = tuple(range(2, v0.ndim))
+        self.lsym = metric.symbol(self.shape, 1.0, device=v0.device, dtype=v0.dtype)
+        # -K with the 1/2 of the central differences of _coadjoint_doubled folded in
+        self.kneg = metric.symbol(self.shape, -1.0, device=v0.device, dtype=v0.dtype) * -0.5
+
+    def momentum(self, vh: torch.Tensor) -> torch.Tensor:
+        return torch.fft.irfftn(vh * self.lsym, s=self.shape, dim=self.dims)
+
+    def velocity(self, vh: torch.Tensor) -> torch.Tensor:
+        return torch.fft.irfftn(vh, s=self.shape, dim=self.dims)
+
+    def rhs_hat(self, v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+        return torch.fft.rfftn(_coadjoint_doubled(v, m), dim=self.dims) * self.kneg
+
+    def rhs_of(self, vh: torch.Tensor) -> torch.Tensor:
+        return self.rhs_hat(self.velocity(vh), self.momentum(vh))
 
 
 def _transport_momentum(m0: torch.Tensor, psi: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
@@ -112,22 +161,32 @@ def _transport_momentum(m0: torch.Tensor, psi: torch.Tensor, grid: torch.Tensor)
     return (jac * m_at.unsqueeze(2)).sum(1) * det
 
 
-def shoot(v0: torch.Tensor, metric: FluidMetric, num_steps: int = 10, method: str = "rk4") -> torch.Tensor:
+def shoot(
+    v0: torch.Tensor,
+    metric: FluidMetric,
+    num_steps: int = 10,
+    method: str = "rk4",
+    modes: int | Sequence[int] | None = None,
+) -> torch.Tensor:
     """Shoot the EPDiff geodesic from ``v0`` over ``t in [0, 1]``.
 
     Args:
         v0: initial velocity ``(B, D, *S)``, D = 2 or 3, voxel units.
         metric: :class:`FluidMetric` (``L``, ``K``).
         num_steps: number of time steps T >= 1; ``dt = 1 / T``.
-        method: ``"euler"``, ``"rk4"`` or ``"lagrangian"``.
+        method: ``"euler"``, ``"rk4"``, ``"lagrangian"`` or ``"flash"`` (band-limited, needs ``modes``).
+        modes: for ``"flash"`` only: Fourier modes kept per axis (int or one per axis, ``<= S``). To stay
+            in the band between calls use :func:`~monai_igg.geodesic.flash.shoot_band`.
 
     Returns:
-        velocities at ``t_k = k / T``: ``(B, T+1, D, *S)``; ``[:, 0]`` is ``v0``. Same dtype as ``v0``
-        (float16 / bfloat16 are integrated in float32); an empty batch gives an empty result.
+        velocities at ``t_k = k / T``: ``(B, T+1, D, *S)``; ``[:, 0]`` is ``v0`` (for ``"flash"``: its
+        band-limited part ``from_band(to_band(v0, modes))``). Same dtype as ``v0`` (float16 / bfloat16
+        are integrated in float32); an empty batch gives an empty result.
 
     Raises:
         ValueError: wrong shape or channel count of ``v0``, non-finite ``v0``, empty spatial axis,
-            ``num_steps < 1``, unknown ``method``, ``metric`` not a :class:`FluidMetric`.
+            ``num_steps < 1``, unknown ``method``, ``metric`` not a :class:`FluidMetric`, ``modes``
+            missing for ``"flash"``, given for another method, or larger than the grid.
         NonFiniteError: (a ``ValueError``) the geodesic became NaN / Inf: ``v0`` is too large or too
             rough for ``num_steps``; the message gives the first bad step and ``max |v0|``.
 
@@ -140,15 +199,33 @@ def shoot(v0: torch.Tensor, metric: FluidMetric, num_steps: int = 10, method: st
         raise ValueError(f"`metric` must be a FluidMetric, got {type(metric).__name__}.")
     if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
         raise ValueError(f"`num_steps` must be an integer >= 1, got {num_steps!r}.")
-    if method not in SHOOTING_METHODS:
-        raise ValueError(f"`method` must be one of {SHOOTING_METHODS}, got {method!r}.")
-    vs = _integrate_epdiff(v0.to(compute_dtype(v0.dtype)), metric, num_steps, method).to(v0.dtype)
-    # One reduction over the result: NaN / Inf spread through every later step (the FFTs of K mix
-    # all voxels), so a single test at the end catches a divergence anywhere along the path.
-    if not bool(torch.isfinite(vs).all()):
+    if method not in SHOOTING_METHODS + BAND_SHOOTING_METHODS:
+        raise ValueError(f"`method` must be one of {SHOOTING_METHODS + BAND_SHOOTING_METHODS}, got {method!r}.")
+    if method in BAND_SHOOTING_METHODS:
+        if modes is None:
+            raise ValueError(f"`modes` is required for method={method!r} (Fourier modes kept per axis).")
+        vs = _shoot_flash(v0.to(compute_dtype(v0.dtype)), metric, num_steps, band_modes(modes, v0.shape[2:]))
+        vs = vs.to(v0.dtype)
+    else:
+        if modes is not None:
+            raise ValueError(
+                f"`modes` is only used by the band-limited methods {BAND_SHOOTING_METHODS}, "
+                f"got modes={modes!r} with method={method!r}."
+            )
+        vs = _integrate_epdiff(v0.to(compute_dtype(v0.dtype)), metric, num_steps, method).to(v0.dtype)
+    # NaN / Inf spread through every later step (the FFTs of K mix all voxels), so a test of the
+    # last step catches a divergence anywhere along the path, at the cost of one field, not T + 1.
+    if not bool(torch.isfinite(vs[:, -1]).all()):
         raise _divergence_error(vs, v0, num_steps, method)
     _warn_energy_drift(vs, metric, num_steps, method)
     return vs
+
+
+def _shoot_flash(v0: torch.Tensor, metric: FluidMetric, num_steps: int, modes: tuple[int, ...]) -> torch.Tensor:
+    """``method="flash"`` on validated input: band RK4, then one zero-padded inverse FFT of all T+1 steps."""
+    spatial = tuple(v0.shape[2:])
+    cs = shoot_band(to_band(v0, modes), metric, spatial, num_steps)  # (B, T+1, D, *modes)
+    return _from_band(cs, spatial)
 
 
 def _divergence_error(vs: torch.Tensor, v0: torch.Tensor, num_steps: int, method: str) -> NonFiniteError:
@@ -189,17 +266,28 @@ def _integrate_epdiff(v0: torch.Tensor, metric: FluidMetric, num_steps: int, met
     dt = 1.0 / num_steps
     out = [v0]
     v = v0
-    if method == "euler":
-        for _ in range(num_steps):
-            v = v + dt * _rhs(v, metric)
-            out.append(v)
-    elif method == "rk4":
-        for _ in range(num_steps):
-            k1 = _rhs(v, metric)
-            k2 = _rhs(v + 0.5 * dt * k1, metric)
-            k3 = _rhs(v + 0.5 * dt * k2, metric)
-            k4 = _rhs(v + dt * k3, metric)
-            v = v + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    if v0.shape[0] == 0:  # the FFT backends reject empty batches
+        return v0.unsqueeze(1).expand(0, num_steps + 1, *v0.shape[1:]).clone()
+    if method in ("euler", "rk4"):
+        ops = _FourierStep(metric, v0)
+        vh = torch.fft.rfftn(v0, dim=ops.dims)
+        m = ops.momentum(vh)
+        for step in range(num_steps):
+            if method == "euler":
+                vh = torch.add(vh, ops.rhs_hat(v, m), alpha=dt)
+            else:
+                # accumulated as the stages come, so that a step holds a few spectra, not four
+                k = ops.rhs_hat(v, m)
+                acc = k
+                k = ops.rhs_of(torch.add(vh, k, alpha=0.5 * dt))
+                acc = torch.add(acc, k, alpha=2.0)
+                k = ops.rhs_of(torch.add(vh, k, alpha=0.5 * dt))
+                acc = torch.add(acc, k, alpha=2.0)
+                k = ops.rhs_of(torch.add(vh, k, alpha=dt))
+                vh = torch.add(vh, torch.add(acc, k), alpha=dt / 6.0)
+            v = ops.velocity(vh)
+            if step < num_steps - 1:
+                m = ops.momentum(vh)
             out.append(v)
     else:
         grid = _identity_grid(tuple(v0.shape[2:]), v0.device, v0.dtype).unsqueeze(0)

@@ -3,19 +3,26 @@
 Both the forward map ``phi_t`` and its inverse ``phi_t^-1`` are advanced with second-order
 (Heun / trapezoidal) steps on the velocities sampled at ``t_k = k / T``, so the composition
 error ``phi_t^-1 o phi_t - id`` stays a small fraction of a voxel for smooth fields.
+
+Band-limited geodesics (:func:`~monai_igg.geodesic.flash.shoot_band`) are integrated from their band
+coefficients: each velocity is brought to full resolution just before the step that samples it, so
+that only two full-resolution velocity fields exist at a time.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 
 from ._checks import check_geodesic
+from .flash import _from_band, check_band
 from .interpolation import _identity_grid, sample_periodic
 
 __all__ = ["integrate"]
 
 
-def integrate(velocities: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def integrate(velocities: torch.Tensor, spatial_size: Sequence[int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Integrate velocities ``v_{t_k}`` into the displacements of ``phi_{t_k}`` and ``phi_{t_k}^-1``.
 
     Forward trajectories use Heun's rule ``y' = y + dt/2 (v_k(y) + v_{k+1}(y + dt v_k(y)))``; the
@@ -23,25 +30,55 @@ def integrate(velocities: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     with the previous inverse: ``phi_{k+1}^-1 = phi_k^-1 o (backward step)``.
 
     Args:
-        velocities: ``(B, T+1, D, *S)`` at ``t_k = k / T``, voxel units.
+        velocities: real ``(B, T+1, D, *S)`` at ``t_k = k / T``, voxel units; or complex band
+            velocities ``(B, T+1, D, *modes)`` (:func:`~monai_igg.geodesic.flash.shoot_band`), with
+            ``spatial_size``.
+        spatial_size: the grid ``S`` of band velocities (required for them, ignored otherwise).
 
     Returns:
         ``(phi, phi_inv)``: displacement fields ``(B, T+1, D, *S)`` of ``phi_t`` and ``phi_t^-1``;
         index 0 is zero (``phi_0 = id``).
 
     Raises:
-        ValueError: wrong rank / component count, fewer than 2 time points, non-finite values.
+        ValueError: wrong rank / component count, fewer than 2 time points, non-finite values; band
+            velocities without ``spatial_size`` or with more modes than it.
     """
-    check_geodesic(velocities, "velocities")
-    num_steps = velocities.shape[1] - 1
+    if isinstance(velocities, torch.Tensor) and velocities.is_complex():
+        if spatial_size is None:
+            raise ValueError("`spatial_size` is required to integrate band velocities (complex `velocities`).")
+        size = tuple(int(n) for n in spatial_size)
+        if velocities.ndim not in (5, 6) or velocities.shape[1] < 2:
+            raise ValueError(
+                f"`velocities` (band) must have shape (B, T+1, D, *modes) with T >= 1, got {tuple(velocities.shape)}."
+            )
+        check_band(velocities.flatten(0, 1), "velocities", size)  # every step, as (B * (T+1), D, *modes)
+
+        def at(k: int) -> torch.Tensor:
+            return _from_band(velocities[:, k], size)
+
+        num_points = velocities.shape[1]
+    else:
+        check_geodesic(velocities, "velocities")
+
+        def at(k: int) -> torch.Tensor:
+            return velocities[:, k]
+
+        num_points = velocities.shape[1]
+    return _integrate(at, num_points)
+
+
+def _integrate(at, num_points: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The time loop of :func:`integrate`; ``at(k)`` gives the full-resolution ``v_{t_k}`` ``(B, D, *S)``."""
+    num_steps = num_points - 1
     dt = 1.0 / num_steps
-    v0 = velocities[:, 0]
+    v0 = at(0)
     grid = _identity_grid(tuple(v0.shape[2:]), v0.device, v0.dtype).unsqueeze(0)
     u = torch.zeros_like(v0)
     u_inv = torch.zeros_like(v0)
     phis, phis_inv = [u], [u_inv]
+    v_b = v0
     for k in range(num_steps):
-        v_a, v_b = velocities[:, k], velocities[:, k + 1]
+        v_a, v_b = v_b, at(k + 1)
         # forward: positions of the particles that started on the grid
         y = grid + u
         # At k = 0 the particles sit exactly on grid nodes, where linear interpolation has a kink

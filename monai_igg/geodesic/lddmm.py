@@ -4,36 +4,72 @@ Minimises, for each pair of a batch independently,
 
     E(v0) = (L v0, v0) + || s o phi_1^-1 - f ||^2 / sigma^2
 
-with autograd through :func:`shoot`, :func:`integrate` and :func:`warp`. The unknown is
-whitened, ``v0 = K^(1/2) w``, so the prior term is ``||w||^2``: every Fourier mode of the
-unknown is equally scaled, which is what makes plain quasi-Newton (L-BFGS) or Adam converge
-in about a hundred Adam iterations instead of thousands (the classical Sobolev-gradient trick).
-Adam is used rather than L-BFGS because a line search that overshoots makes the explicit EPDiff
-integrator diverge; Adam's bounded per-coordinate steps never do at these learning rates.
+with autograd through :func:`shoot`, :func:`integrate` and :func:`warp`. The unknown is whitened,
+``v0 = K^(1/2) w``, so the prior term is ``||w||^2`` and every Fourier mode of the unknown is equally
+scaled (the Sobolev-gradient trick); on top of it, by default:
 
-A too large ``lr`` or a too small ``sigma`` still can: the optimisation stops at the first non-finite
-energy or gradient with a :class:`NonFiniteError` naming the argument to change (and the iteration),
-instead of iterating on NaN. float16 / bfloat16 images are registered in float32 and the fields
-returned in the images' dtype; an empty batch returns empty fields without iterating.
+- coarse to fine: the pair is registered on a pyramid of grids (each side halved, down to 32 voxels),
+  the metric rescaled to each grid, and ``v0`` carried to the next grid by Fourier interpolation;
+- band-limited unknown: only the Fourier modes of ``w`` that ``K^(1/2)`` does not damp below 1 % are
+  optimised (:func:`~monai_igg.geodesic.registration_schedule.default_modes`);
+- L-BFGS with a strong Wolfe line search whose trial points are kept inside the integrator's stable
+  range (see :mod:`~monai_igg.geodesic.optimizers`), stopped when an iteration gains less than ``tol``;
+- a CFL rule for the time grid: ``T = ceil(max|v0| / courant)`` steps, so that no step moves a particle
+  more than ``courant`` (0.5) voxels; re-evaluated at every energy evaluation;
+- a kernel width that follows the image size (when ``metric`` is None,
+  :func:`~monai_igg.geodesic.registration_schedule.default_metric`);
+- a folded result (``min det D phi_1 <= 0``) is registered again with half the Courant number and,
+  when the metric was chosen by the rule, a 4x wider ``alpha``, at most ``fold_retries`` times; what was
+  done is listed in ``RegistrationResult.retries``;
+- large grids (>= 2^20 voxels) are shot under activation checkpointing, so autograd keeps a few fields
+  per block of time steps instead of every intermediate of every step.
+
+Adam (``optimizer="adam"``, the previous default, or whenever ``lr`` is given) stays available. A too
+large ``lr`` or a too small ``sigma`` can make it diverge: the optimisation stops at the first non-finite
+energy or gradient with a :class:`NonFiniteError` naming the argument to change, instead of iterating on
+NaN. float16 / bfloat16 images are registered in float32 and the fields returned in the images' dtype;
+an empty batch returns empty fields without iterating.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
-from tqdm.auto import tqdm
+import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint as _checkpoint
 
 from ._checks import EnergyDriftWarning, NonFiniteError, check_finite, check_image, check_positive, compute_dtype
 from .differential import jacobian_determinant
 from .epdiff import SHOOTING_METHODS, _max_norm, shoot
 from .flow import integrate
-from .interpolation import warp
+from .interpolation import compose, warp
 from .metric import FluidMetric
+from .optimizers import Diverged, TrialRejected, minimize_adam, minimize_lbfgs
+from .registration_schedule import (
+    COURANT,
+    MAX_STEPS,
+    MIN_STEPS,
+    STABLE_DISPLACEMENT_PER_STEP,
+    BandLimited,
+    cfl_num_steps,
+    check_modes,
+    default_levels,
+    default_metric,
+    level_metric,
+    level_modes,
+    level_shapes,
+    resample_velocity,
+)
 
-__all__ = ["register", "RegistrationResult", "registration_energy"]
+__all__ = ["register", "RegistrationResult", "registration_energy", "OPTIMIZERS"]
+
+OPTIMIZERS = ("lbfgs", "adam")
+# Grids from this many voxels on are shot under checkpointing by default (128^3 is 2^21).
+CHECKPOINT_VOXELS = 2**20
 
 
 @dataclass
@@ -47,9 +83,18 @@ class RegistrationResult:
         phi_inv: displacements of ``phi_t^-1`` ``(B, T+1, D, *S)``.
         warped: ``source o phi_1^-1`` ``(B, C, *S)``.
         detjac: Jacobian determinant of ``phi_1`` ``(B, 1, *S)``.
-        loss_history: total energy (summed over the batch) per iteration.
+        loss_history: total energy (summed over the batch) of every evaluated point, levels in order,
+            each level ending with its final energy.
         energy: final ``(L v0, v0)`` per pair ``(B,)``.
         image_error: final ``||s o phi_1^-1 - f||^2`` per pair ``(B,)``.
+        num_steps: time steps T of the returned geodesic.
+        metric: the metric of the returned geodesic (the rule's choice, or after a fold retry).
+        iterations: optimiser iterations per level (coarsest first; retries appended).
+        evaluations: energy evaluations per level (line-search trials included).
+        rejected: trial points per level that the line search was refused (beyond the integrator's range).
+        converged: the last level stopped on ``tol`` / ``patience`` rather than on ``max_iter``.
+        retries: one line per fold retry: what was changed.
+        modes: Fourier modes per axis of the unknown on the finest grid.
     """
 
     v0: torch.Tensor
@@ -61,6 +106,38 @@ class RegistrationResult:
     loss_history: list = field(default_factory=list)
     energy: torch.Tensor | None = None
     image_error: torch.Tensor | None = None
+    num_steps: int = 0
+    metric: FluidMetric | None = None
+    iterations: list = field(default_factory=list)
+    evaluations: list = field(default_factory=list)
+    rejected: list = field(default_factory=list)
+    converged: bool = False
+    retries: list = field(default_factory=list)
+    modes: tuple = ()
+
+
+def _final_inverse_checkpointed(v0: torch.Tensor, metric: FluidMetric, num_steps: int, method: str, block: int):
+    """Displacement of ``phi_1^-1`` with the geodesic shot in checkpointed blocks of ``block`` steps.
+
+    EPDiff is quadratic and homogeneous, so ``k`` steps of ``dt = 1 / T`` from ``v`` are exactly
+    ``shoot(v * k / T, num_steps=k) * T / k``; the inverse map follows the recurrence of :func:`integrate`
+    (mirrored Heun step, then composition), so both give the same numbers up to rounding.
+    """
+
+    def run_block(v: torch.Tensor, u_inv: torch.Tensor, k: int):
+        vs = shoot(v * (k / num_steps), metric, num_steps=k, method=method) * (num_steps / k)
+        dt = 1.0 / num_steps
+        for j in range(k):
+            v_a, v_b = vs[:, j], vs[:, j + 1]
+            back = -0.5 * dt * (v_b + warp(v_a, -dt * v_b))
+            u_inv = compose(u_inv, back)
+        return vs[:, -1], u_inv
+
+    v, u_inv = v0, torch.zeros_like(v0)
+    for start in range(0, num_steps, block):
+        k = min(block, num_steps - start)
+        v, u_inv = _checkpoint(run_block, v, u_inv, k, use_reentrant=False)
+    return u_inv
 
 
 def registration_energy(
@@ -71,15 +148,28 @@ def registration_energy(
     sigma: float,
     num_steps: int,
     method: str,
+    checkpoint: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-pair terms of the LDDMM energy.
+
+    Args:
+        v0: initial velocity ``(B, D, *S)``.
+        source, target: images ``(B, C, *S)``.
+        metric: the :class:`FluidMetric`.
+        sigma: noise level of the image term.
+        num_steps: time steps T.
+        method: shooting method (``"euler"`` or ``"rk4"`` when checkpointed).
+        checkpoint: 0 shoots in one graph; ``k >= 1`` recomputes the geodesic in blocks of ``k`` steps
+            during the backward pass (memory of a few fields per block instead of every intermediate).
 
     Returns:
         ``(total, prior, image_error)``, each ``(B,)``: ``total = prior + image_error / sigma^2``.
     """
-    vs = shoot(v0, metric, num_steps=num_steps, method=method)
-    _, phi_inv = integrate(vs)
-    warped = warp(source, phi_inv[:, -1])
+    if checkpoint:
+        u_inv = _final_inverse_checkpointed(v0, metric, num_steps, method, int(checkpoint))
+    else:
+        u_inv = integrate(shoot(v0, metric, num_steps=num_steps, method=method))[1][:, -1]
+    warped = warp(source, u_inv)
     image_error = (warped - target).square().flatten(1).sum(1)
     prior = metric.energy(v0)
     return prior + image_error / sigma**2, prior, image_error
@@ -88,33 +178,56 @@ def registration_energy(
 def register(
     source: torch.Tensor,
     target: torch.Tensor,
-    metric: FluidMetric,
-    num_steps: int = 10,
+    metric: FluidMetric | None = None,
+    num_steps: int | None = None,
     sigma: float = 0.05,
-    max_iter: int = 150,
+    max_iter: int | None = None,
     method: str = "rk4",
-    lr: float = 0.05,
+    lr: float | None = None,
     v0_init: torch.Tensor | None = None,
-    tol: float = 1e-6,
+    tol: float | None = None,
     patience: int = 20,
     progress: bool = False,
+    optimizer: str | None = None,
+    levels: int | None = None,
+    modes: int | Sequence[int] | None = None,
+    courant: float = COURANT,
+    max_steps: int = MAX_STEPS,
+    fold_retries: int = 2,
+    checkpoint: bool | int | None = None,
 ) -> RegistrationResult:
-    """LDDMM registration by geodesic shooting for a batch of pairs.
+    """LDDMM registration by geodesic shooting for a batch of pairs (see the module docstring).
 
     Args:
         source: template images ``s``, ``(B, C, *S)``.
         target: target images ``f``, ``(B, C, *S)``.
-        metric: :class:`FluidMetric` of the prior.
-        num_steps: time steps of the geodesic T.
+        metric: :class:`FluidMetric` of the prior on the grid ``S``; None: the size rule
+            ``alpha = 3 max(1, max(S) / 64)^2``, ``gamma = 1``, ``power = 3``
+            (:func:`~monai_igg.geodesic.registration_schedule.default_metric`).
+        num_steps: time steps T of the geodesic; None: the CFL rule ``T = ceil(max|v0| / courant)``
+            clamped to ``[4, max_steps]``, evaluated for every trial ``v0``.
         sigma: noise level of the image term (intensity units); smaller trusts the images more.
-        max_iter: Adam iterations.
+        max_iter: optimiser iterations per level; None: 100 for L-BFGS, 150 for Adam.
         method: shooting method, see :func:`shoot`.
-        lr: Adam learning rate on the whitened unknown ``w = L^(1/2) v0``.
+        lr: Adam learning rate on the whitened unknown ``w = L^(1/2) v0``; giving it selects Adam when
+            ``optimizer`` is None. None: 0.05.
         v0_init: optional finite initial ``v0`` ``(B, D, *S)``.
-        tol: stop early when the best energy has not improved by more than ``tol`` (relative) for
-            ``patience`` iterations (Adam is not monotone, so a single-step test would stop on a wobble).
-        patience: iterations without improvement before stopping.
+        tol: convergence: L-BFGS stops when 5 iterations lower the energy by less than ``5 tol`` times the
+            level's unregistered energy ``||s - f||^2 / sigma^2``; Adam when the best energy has not improved
+            by ``tol`` (relative) for ``patience`` iterations. None: 1e-4 (L-BFGS), 1e-6 (Adam).
+        patience: Adam iterations without improvement before stopping.
         progress: show a tqdm progress bar with the current energy.
+        optimizer: ``"lbfgs"`` or ``"adam"``; None: ``"adam"`` if ``lr`` is given, else ``"lbfgs"``.
+        levels: pyramid levels (1: the full grid only); None: halve while the smallest side stays >= 32
+            (at most 4 levels).
+        modes: Fourier modes per axis of the unknown on the finest grid (an int or one per axis, made odd;
+            >= the side: all); None: the modes ``K^(1/2)`` passes at >= 1 % of its gain.
+        courant: voxels per time step of the CFL rule (used when ``num_steps`` is None).
+        max_steps: most time steps of the CFL rule.
+        fold_retries: how often a folded result is registered again with half the Courant number (when
+            ``num_steps`` is None) and a 4x ``alpha`` (when ``metric`` is None); 0 returns it as it is.
+        checkpoint: shoot under activation checkpointing: True (blocks of ``ceil(sqrt(T))`` steps), an
+            int (the block length) or False; None: when the grid has >= 2^20 voxels.
 
     Returns:
         :class:`RegistrationResult` (tensors detached; fields in the dtype of ``source``, float32 for
@@ -122,13 +235,15 @@ def register(
 
     Raises:
         ValueError: shapes of source and target differ, non-finite images, empty channel or spatial
-            axis, ``sigma <= 0``, ``max_iter < 1``, ``lr <= 0``, unknown method, bad ``v0_init``.
+            axis, ``sigma <= 0``, ``max_iter < 1``, ``lr <= 0``, unknown method or optimizer, bad
+            ``v0_init``, ``levels``, ``modes``, ``courant``, ``max_steps``, ``fold_retries`` or
+            ``checkpoint`` (e.g. with ``method="lagrangian"``, whose steps do not split into blocks).
         NonFiniteError: (a ``ValueError``) ``1 / sigma^2`` overflows the dtype (``parameter ==
-            "sigma"``), or the energy or its gradient became NaN / Inf at some iteration: at the
-            first one (nothing moved yet), ``sigma`` is too small or the images too large (or
-            ``v0_init`` does not shoot, ``parameter == "v0_init"``); after Adam
-            steps, ``lr`` is too large (``parameter == "lr"``, v0 grew beyond the image) or the
-            time grid too coarse for the iterate (``parameter == "num_steps"``).
+            "sigma"``), or the energy or its gradient became NaN / Inf: at the starting point, ``sigma``
+            is too small or the images too large (or ``v0_init`` does not shoot, ``parameter ==
+            "v0_init"``); after Adam steps, ``lr`` is too large (``parameter == "lr"``, v0 grew beyond
+            the image) or the time grid too coarse for the iterate (``parameter == "num_steps"``).
+            L-BFGS backtracks from such trial points instead.
 
     Warns:
         EnergyDriftWarning: the final geodesic does not conserve its energy (see :func:`shoot`).
@@ -140,13 +255,48 @@ def register(
     check_finite(source, "source")
     check_finite(target, "target")
     check_positive(sigma, "sigma")
-    if not isinstance(metric, FluidMetric):
-        raise ValueError(f"`metric` must be a FluidMetric, got {type(metric).__name__}.")
-    if not isinstance(max_iter, int) or max_iter < 1:
+    if metric is not None and not isinstance(metric, FluidMetric):
+        raise ValueError(f"`metric` must be a FluidMetric or None, got {type(metric).__name__}.")
+    if optimizer is None:
+        optimizer = "adam" if lr is not None else "lbfgs"
+    if optimizer not in OPTIMIZERS:
+        raise ValueError(f"`optimizer` must be one of {OPTIMIZERS}, got {optimizer!r}.")
+    if max_iter is None:
+        max_iter = 100 if optimizer == "lbfgs" else 150
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
         raise ValueError(f"`max_iter` must be an integer >= 1, got {max_iter!r}.")
+    lr = 0.05 if lr is None else lr
     check_positive(lr, "lr")
+    tol = (1e-4 if optimizer == "lbfgs" else 1e-6) if tol is None else tol
+    check_positive(tol, "tol")
     if method not in SHOOTING_METHODS:
         raise ValueError(f"`method` must be one of {SHOOTING_METHODS}, got {method!r}.")
+    if num_steps is not None and (isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1):
+        raise ValueError(f"`num_steps` must be None or an integer >= 1, got {num_steps!r}.")
+    check_positive(courant, "courant")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < MIN_STEPS:
+        raise ValueError(f"`max_steps` must be an integer >= {MIN_STEPS}, got {max_steps!r}.")
+    if isinstance(fold_retries, bool) or not isinstance(fold_retries, int) or fold_retries < 0:
+        raise ValueError(f"`fold_retries` must be an integer >= 0, got {fold_retries!r}.")
+    spatial = tuple(int(s) for s in source.shape[2:])
+    if levels is None:
+        levels = default_levels(spatial)
+    if isinstance(levels, bool) or not isinstance(levels, int) or levels < 1:
+        raise ValueError(f"`levels` must be None or an integer >= 1, got {levels!r}.")
+    if 2 ** (levels - 1) > min(spatial):
+        raise ValueError(f"`levels`={levels} halves the grid {spatial} below one voxel.")
+    requested_modes = check_modes(modes, spatial)
+    if checkpoint is None:
+        checkpoint = math.prod(spatial) >= CHECKPOINT_VOXELS and method != "lagrangian"
+    if isinstance(checkpoint, bool):
+        block = -1 if checkpoint else 0  # -1: chosen from T below
+    elif isinstance(checkpoint, int) and checkpoint >= 1:
+        block = checkpoint
+    else:
+        raise ValueError(f"`checkpoint` must be None, a bool or an integer >= 1, got {checkpoint!r}.")
+    if block and method == "lagrangian":
+        raise ValueError("`checkpoint` needs method 'euler' or 'rk4': the 'lagrangian' steps do not split into blocks.")
+
     out_dtype = source.dtype if source.is_floating_point() else torch.float32
     dtype = compute_dtype(out_dtype)
     source = source.to(dtype)
@@ -161,27 +311,26 @@ def register(
             parameter="sigma",
         )
     dims = source.ndim - 2
-    vshape = (source.shape[0], dims, *source.shape[2:])
+    vshape = (source.shape[0], dims, *spatial)
     if v0_init is not None:
         if not isinstance(v0_init, torch.Tensor) or tuple(v0_init.shape) != vshape:
             got = tuple(v0_init.shape) if isinstance(v0_init, torch.Tensor) else type(v0_init).__name__
             raise ValueError(f"`v0_init` must have shape {vshape}, got {got}.")
         check_finite(v0_init, "v0_init")
-        w0 = metric.apply(v0_init.to(dtype), 0.5)
+        v0 = v0_init.to(dtype)
     else:
-        w0 = torch.zeros(vshape, dtype=dtype, device=source.device)
-    w = w0.detach().clone().requires_grad_(True)
+        v0 = torch.zeros(vshape, dtype=dtype, device=source.device)
+    auto_metric = metric is None
+    fine_metric = default_metric(spatial) if auto_metric else metric
+    state = {"num_steps": num_steps or MIN_STEPS, "v_max": 0.0}
 
-    def objective() -> torch.Tensor:
-        total, _, _ = registration_energy(metric.apply(w, -0.5), source, target, metric, sigma, num_steps, method)
-        return total.sum()
-
-    def diverged(iteration: int, what: str) -> NonFiniteError:
+    def diverged(err: Diverged, level_steps: str) -> NonFiniteError:
+        iteration, what = err.iteration, err.what
         if iteration == 0 and what == "geodesic":
-            # Before any Adam step the unknown is v0_init (a zero v0 always shoots finitely).
+            # A zero v0 always shoots finitely: at the starting point only `v0_init` can fail.
             return NonFiniteError(
                 f"non-finite geodesic at iteration 0: `v0_init` is too large or too rough for "
-                f"`num_steps`={num_steps}.",
+                f"`num_steps`={level_steps}.",
                 parameter="v0_init",
             )
         if iteration == 0:
@@ -191,10 +340,10 @@ def register(
                 f"{dtype}; increase `sigma` (got {sigma!r}) or rescale the image intensities.",
                 parameter="sigma",
             )
-        v_max = _max_norm(metric.apply(w.detach(), -0.5))
+        v_max = state["v_max"]
         # Adam moves each whitened coordinate by about `lr` per step: a v0 larger than the image can
         # only come from too long steps; a modest one that still diverges is too rough for the time grid.
-        if not v_max <= max(source.shape[2:]):
+        if not v_max <= max(spatial):
             return NonFiniteError(
                 f"non-finite {what} at iteration {iteration}: the Adam steps (`lr`={lr!r}) moved v0 to "
                 f"max |v0| = {v_max:.4g} voxels, larger than the image; lower `lr`.",
@@ -202,62 +351,136 @@ def register(
             )
         return NonFiniteError(
             f"non-finite {what} at iteration {iteration}: the geodesic of v0 (max |v0| = {v_max:.4g} voxels) "
-            f"diverged with `num_steps`={num_steps}; use more `num_steps`, a smoother metric (larger alpha / "
+            f"diverged with `num_steps`={level_steps}; use more `num_steps`, a smoother metric (larger alpha / "
             f"power) or a larger `sigma` (got {sigma!r}).",
             parameter="num_steps",
         )
 
-    opt = torch.optim.Adam([w], lr=lr)
-    history: list[float] = []
-    best, since_best = float("inf"), 0
-    # Nothing to optimise in an empty batch (and Adam has no state for an empty tensor).
-    bar = tqdm(range(max_iter if vshape[0] > 0 else 0), desc="LDDMM", disable=not progress, leave=False)
-    for iteration in bar:
-        opt.zero_grad()
-        try:
-            # Intermediate iterates may drift; only the returned geodesic is worth a warning.
-            with warnings.catch_warnings():
+    def steps_for(v: torch.Tensor, cfl: float) -> int:
+        return num_steps if num_steps is not None else cfl_num_steps(v, cfl, MIN_STEPS, max_steps)
+
+    def block_for(steps: int) -> int:
+        return block if block > 0 else (math.ceil(math.sqrt(steps)) if block < 0 else 0)
+
+    def optimise(v_start: torch.Tensor, lvl_metric: FluidMetric, shape: tuple, src, tgt, cfl: float):
+        """One level: returns (v0, trace, modes)."""
+        band = BandLimited(shape, level_modes(requested_modes, lvl_metric, shape))
+        x = band.to_band(lvl_metric.apply(v_start, 0.5)).detach().clone().requires_grad_(True)
+        # Trial points beyond what the integrator resolves are rejected before integrating them.
+        cap = cfl * max_steps if num_steps is None else STABLE_DISPLACEMENT_PER_STEP[method] * num_steps
+
+        def energy(y: torch.Tensor) -> torch.Tensor:
+            v = lvl_metric.apply(band.to_field(y), -0.5)
+            speed = _max_norm(v)
+            state["v_max"] = speed
+            if optimizer == "lbfgs" and not speed <= cap:
+                raise TrialRejected(f"max|v0| = {speed:.3g} > {cap:.3g}")
+            steps = steps_for(v, cfl)
+            state["num_steps"] = steps
+            with warnings.catch_warnings():  # intermediate iterates may drift; only the result warns
                 warnings.simplefilter("ignore", EnergyDriftWarning)
-                loss = objective()
-        except NonFiniteError as err:
-            bar.close()
-            raise diverged(iteration, "geodesic") from err
-        value = float(loss.detach())
-        if not math.isfinite(value):
-            bar.close()
-            raise diverged(iteration, "energy")
-        loss.backward()
-        if not bool(torch.isfinite(w.grad).all()):
-            bar.close()
-            raise diverged(iteration, "gradient")
-        opt.step()
-        history.append(value)
-        bar.set_postfix(energy=f"{history[-1]:.4g}")
-        if len(history) == 1 or history[-1] < best - tol * abs(best):
-            best, since_best = history[-1], 0
-        else:
-            since_best += 1
-            if since_best >= patience:
-                break
-    bar.close()
+                total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps, method, block_for(steps))
+            return total.sum()
+
+        try:
+            if optimizer == "lbfgs":
+                # tol is relative to the unregistered mismatch of the level, not to the level's starting
+                # energy: a fine level that starts from the coarse solution must not iterate longer.
+                unregistered = float((src - tgt).square().sum()) / sigma2
+                trace = minimize_lbfgs(
+                    x, energy, max_iter, tol, scale=unregistered, geodesic_errors=(NonFiniteError,), progress=progress
+                )
+            else:
+                trace = minimize_adam(x, energy, max_iter, tol, lr, patience, (NonFiniteError,), progress)
+        except Diverged as err:
+            raise diverged(err, str(state["num_steps"] if num_steps is None else num_steps)) from None
+        with torch.no_grad():
+            return lvl_metric.apply(band.to_field(x.detach()), -0.5), trace, band.modes
+
+    history: list[float] = []
+    iterations: list[int] = []
+    evaluations: list[int] = []
+    rejected: list[int] = []
+    retries: list[str] = []
+    shapes = level_shapes(spatial, levels)
+    cfl = float(courant)
+    converged = False
+    modes_used: tuple = spatial
+    if vshape[0] > 0:
+        v = resample_velocity(v0, shapes[0])
+        for shape in shapes:
+            v = resample_velocity(v, shape)
+            if shape == spatial:
+                src, tgt = source, target
+            else:
+                src, tgt = (F.interpolate(x, size=shape, mode="area") for x in (source, target))
+            lvl_metric = level_metric(fine_metric, spatial, shape)
+            v, trace, modes_used = optimise(v, lvl_metric, shape, src, tgt, cfl)
+            history.extend(trace.history)
+            iterations.append(trace.iterations)
+            evaluations.append(trace.evaluations)
+            rejected.append(trace.rejected)
+            converged = trace.converged
+            if shape != spatial:
+                with torch.no_grad():
+                    total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps_for(v, cfl), method)
+                history.append(float(total.sum()))
+        v0 = v
+
+    def finish(v0: torch.Tensor, lvl_metric: FluidMetric, cfl: float):
+        steps = steps_for(v0, cfl)
+        with torch.no_grad():
+            try:
+                vs = shoot(v0, lvl_metric, num_steps=steps, method=method)
+            except NonFiniteError as err:
+                state["v_max"] = _max_norm(v0)
+                raise diverged(Diverged(len(history), "geodesic"), str(steps)) from err
+            phi, phi_inv = integrate(vs)
+            return vs, phi, phi_inv, jacobian_determinant(phi[:, -1]), steps
+
+    vs, phi, phi_inv, detjac, steps = finish(v0, fine_metric, cfl)
+    for _ in range(fold_retries if vshape[0] > 0 else 0):
+        if not (float(detjac.min()) <= 0 and (num_steps is None or auto_metric)):
+            break
+        what = []
+        if num_steps is None:
+            cfl /= 2.0
+            what.append(f"courant {2 * cfl:g} -> {cfl:g}")
+        if auto_metric:
+            old = fine_metric.alpha
+            fine_metric = FluidMetric(alpha=4.0 * old, gamma=fine_metric.gamma, power=fine_metric.power)
+            what.append(f"alpha {old:g} -> {fine_metric.alpha:g}")
+        retries.append(f"min DetJac {float(detjac.min()):.3g} <= 0: registered again with " + ", ".join(what))
+        v0, trace, modes_used = optimise(v0, fine_metric, spatial, source, target, cfl)
+        history.extend(trace.history)
+        iterations.append(trace.iterations)
+        evaluations.append(trace.evaluations)
+        rejected.append(trace.rejected)
+        converged = trace.converged
+        vs, phi, phi_inv, detjac, steps = finish(v0, fine_metric, cfl)
 
     with torch.no_grad():
-        v0 = metric.apply(w.detach(), -0.5)
-        try:
-            vs = shoot(v0, metric, num_steps=num_steps, method=method)
-        except NonFiniteError as err:
-            raise diverged(len(history), "geodesic") from err
-        phi, phi_inv = integrate(vs)
         warped = warp(source, phi_inv[:, -1])
         image_error = (warped - target).square().flatten(1).sum(1)
+        energy = fine_metric.energy(v0)
+        if vshape[0] > 0:
+            history.append(float((energy + image_error / sigma2).sum()))
         return RegistrationResult(
             v0=v0.to(out_dtype),
             velocities=vs.to(out_dtype),
             phi=phi.to(out_dtype),
             phi_inv=phi_inv.to(out_dtype),
             warped=warped.to(out_dtype),
-            detjac=jacobian_determinant(phi[:, -1]).to(out_dtype),
+            detjac=detjac.to(out_dtype),
             loss_history=history,
-            energy=metric.energy(v0),
+            energy=energy,
             image_error=image_error,
+            num_steps=steps,
+            metric=fine_metric,
+            iterations=iterations,
+            evaluations=evaluations,
+            rejected=rejected,
+            converged=converged,
+            retries=retries,
+            modes=modes_used,
         )

@@ -1,0 +1,220 @@
+"""register: coarse to fine, band-limited unknown, guarded L-BFGS, convergence stopping, CFL rule, folding."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from monai_igg.geodesic import (
+    FluidMetric,
+    cfl_num_steps,
+    default_levels,
+    default_metric,
+    default_modes,
+    integrate,
+    register,
+    registration_energy,
+    shoot,
+    warp,
+)
+from monai_igg.geodesic.optimizers import TrialRejected, minimize_lbfgs
+from monai_igg.geodesic.registration_schedule import level_metric, level_shapes
+
+METRIC = FluidMetric()
+
+
+def _pair(shape, displacement, seed=0, metric=METRIC, steps=10):
+    """A smooth texture and its deformation along a known geodesic of ``metric``."""
+    g = torch.Generator().manual_seed(seed)
+    x = metric.apply(torch.randn(1, 1, *shape, generator=g, dtype=torch.float64), -0.6)
+    src = ((x - x.min()) / (x.max() - x.min())).float()
+    v = metric.random_velocity(1, shape, displacement, generator=g, dtype=torch.float32)
+    tgt = warp(src, integrate(shoot(v, metric, num_steps=steps))[1][:, -1])
+    return src, tgt, v
+
+
+def _residual(res, src, tgt) -> float:
+    return float((res.warped - tgt).norm() / (src - tgt).norm())
+
+
+def test_cfl_rule_steps_grow_with_speed():
+    v = METRIC.random_velocity(1, (16, 16), 1.0, generator=torch.Generator().manual_seed(0))
+    steps = [cfl_num_steps(a * v) for a in (1.0, 4.0, 16.0)]
+    assert steps == [4, 8, 32]  # ceil(max|v| / 0.5), at least 4
+    assert cfl_num_steps(100 * v) == 64 and cfl_num_steps(3.0, courant=0.25) == 12
+    with pytest.raises(ValueError, match="courant"):
+        cfl_num_steps(v, courant=0.0)
+    with pytest.raises(ValueError, match="min_steps"):
+        cfl_num_steps(v, min_steps=8, max_steps=4)
+
+
+def test_cfl_rule_in_register_follows_the_result():
+    src, tgt, _ = _pair((24, 24), 1.0)
+    small = register(src, tgt, METRIC, sigma=0.01, max_iter=15)
+    src, tgt, _ = _pair((24, 24), 5.0)
+    large = register(src, tgt, METRIC, sigma=0.01, max_iter=15)
+    for res in (small, large):
+        assert res.num_steps == cfl_num_steps(res.v0)
+        assert res.velocities.shape[1] == res.num_steps + 1
+    assert large.num_steps > small.num_steps
+
+
+def test_size_rules():
+    assert default_metric((64, 64)).alpha == 3.0 and default_metric((32, 32)).alpha == 3.0
+    assert default_metric((256, 200)).alpha == pytest.approx(48.0)
+    assert default_levels((16, 16)) == 1 and default_levels((64, 64)) == 2 and default_levels((257, 221)) == 3
+    assert level_shapes((257, 221), 3) == [(65, 56), (129, 111), (257, 221)]
+    # the same continuous operator: the coarse symbol at the coarse frequency equals the fine one
+    coarse = level_metric(FluidMetric(alpha=12.0), (128, 128), (64, 64))
+    assert coarse.alpha == pytest.approx(3.0)
+    fine_sym = FluidMetric(alpha=12.0).symbol((128, 128))[1, 0]
+    coarse_sym = coarse.symbol((64, 64))[1, 0]
+    assert float(coarse_sym / fine_sym) == pytest.approx(1.0, rel=1e-3)
+    # the narrow paper kernel passes every mode; a 16x wider one keeps an odd band
+    assert default_modes(METRIC, (64, 64)) == (64, 64)
+    wide = default_modes(FluidMetric(alpha=48.0), (256, 200))
+    assert all(m % 2 == 1 and m < n for m, n in zip(wide, (256, 200)))
+
+
+def test_band_limited_unknown_stays_in_the_band():
+    src, tgt, _ = _pair((32, 32), 2.0)
+    res = register(src, tgt, METRIC, sigma=0.01, max_iter=40, modes=9, levels=1)
+    assert res.modes == (9, 9)
+    spec = torch.fft.fftn(res.v0.double(), dim=(2, 3)).abs()
+    k = torch.fft.fftfreq(32, 1 / 32).abs()
+    outside = (k[:, None] > 4) | (k[None, :] > 4)
+    assert float(spec[..., outside].max()) < 1e-5 * float(spec.max())
+    assert _residual(res, src, tgt) < 0.5
+    full = register(src, tgt, METRIC, sigma=0.01, max_iter=40, levels=1, modes=32)
+    assert full.modes == (32, 32) and float(torch.fft.fftn(full.v0.double(), dim=(2, 3)).abs()[..., outside].max()) > 0
+
+
+@pytest.mark.slow
+def test_multiresolution_recovers_the_geodesic():
+    src, tgt, v_true = _pair((64, 64), 3.0, seed=1)
+    res = register(src, tgt, METRIC, sigma=0.005)
+    assert len(res.iterations) == 2  # 32^2 then 64^2
+    assert _residual(res, src, tgt) < 0.1
+    assert float((res.v0 - v_true).norm() / v_true.norm()) < 0.3
+    assert float(res.detjac.min()) > 0
+    # the coarse level did most of the work: the fine level started far below the unregistered energy
+    fine_start = res.loss_history[res.evaluations[0] + 1]
+    assert fine_start < 0.2 * float((src - tgt).square().sum()) / 0.005**2
+
+
+def test_lbfgs_guard_backtracks_from_rejected_trials():
+    # A nearly linear slope towards a minimum close to the edge of the region where the energy is defined
+    # (|x| <= 2): the line search starts at 1 / |g|_1 and extrapolates up to x10 per trial, past the edge;
+    # rejected trials must bring it back, not break it.
+    x = torch.zeros(50, requires_grad=True)
+
+    def energy(y):
+        if float(y.detach().abs().max()) > 2.0:
+            raise TrialRejected("outside")
+        return 1e4 * (1.0 + (y - 1.9).square()).sqrt().sum()
+
+    trace = minimize_lbfgs(x, energy, max_iter=50, tol=1e-9)
+    assert trace.rejected >= 1
+    assert torch.allclose(x.detach(), torch.full((50,), 1.9), atol=1e-3)
+
+
+def test_lbfgs_register_rejects_unstable_trials_and_converges():
+    # One RK4 time step resolves at most 2 voxels, the pair needs 3: the line search overshoots past 2.
+    src, tgt, _ = _pair((32, 32), 3.0, seed=2)
+    res = register(src, tgt, METRIC, sigma=0.005, num_steps=1, levels=1, max_iter=60)
+    assert sum(res.rejected) >= 1 and float(res.v0.norm(dim=1).max()) <= 2.0
+    assert all(math.isfinite(e) for e in res.loss_history)
+    assert res.loss_history[-1] < 0.3 * res.loss_history[0]
+    assert torch.isfinite(res.v0).all() and _residual(res, src, tgt) < 0.5
+
+
+@pytest.mark.slow
+def test_convergence_stops_before_max_iter():
+    src, tgt, _ = _pair((32, 32), 1.0, seed=3)
+    for optimizer in ("lbfgs", "adam"):
+        lr = 0.05 if optimizer == "adam" else None
+        res = register(src, tgt, METRIC, sigma=0.02, max_iter=300, optimizer=optimizer, lr=lr)
+        assert res.converged and res.iterations[-1] < 300
+        assert _residual(res, src, tgt) < 0.3
+
+
+def test_folding_retry_reports_what_changed():
+    # A very rough metric and a tiny sigma fold; the retries halve the Courant number (more steps).
+    src, tgt, _ = _pair((16, 16), 2.5, seed=4)
+    rough = FluidMetric(alpha=0.01, power=1.0)
+    base = register(src, tgt, rough, sigma=1e-3, max_iter=40, fold_retries=0)
+    assert float(base.detjac.min()) <= 0 and base.retries == []
+    res = register(src, tgt, rough, sigma=1e-3, max_iter=40, fold_retries=2)
+    assert 1 <= len(res.retries) <= 2 and "courant" in res.retries[0]
+    assert res.num_steps > base.num_steps
+    assert len(res.iterations) == 1 + len(res.retries)
+    # with the metric left to the rule, the retry also widens the kernel, which removes the folds
+    auto = register(src, tgt, None, sigma=1e-3, max_iter=40, courant=4.0, max_steps=4)
+    assert float(auto.detjac.min()) > 0 or auto.retries
+
+
+@pytest.mark.parametrize("shape", [(12, 10), (6, 8, 6)])
+def test_checkpointed_gradient_matches_plain(shape):
+    g = torch.Generator().manual_seed(5)
+    v0 = METRIC.random_velocity(1, shape, 1.5, generator=g, dtype=torch.float64).requires_grad_(True)
+    src = METRIC.apply(torch.randn(1, 1, *shape, generator=g, dtype=torch.float64), -0.5)
+    tgt = torch.roll(src, 1, dims=2)
+    grads = []
+    for block in (0, 1, 2):
+        total, _, _ = registration_energy(v0, src, tgt, METRIC, 0.1, 5, "rk4", checkpoint=block)
+        (grad,) = torch.autograd.grad(total.sum(), v0)
+        grads.append(grad)
+    for grad in grads[1:]:
+        assert float((grad - grads[0]).norm() / grads[0].norm()) < 1e-5
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"optimizer": "sgd"}, "optimizer"),
+        ({"levels": 0}, "levels"),
+        ({"levels": 6}, "levels"),
+        ({"modes": 0}, "modes"),
+        ({"modes": (3, 3, 3)}, "modes"),
+        ({"modes": "low"}, "modes"),
+        ({"courant": 0.0}, "courant"),
+        ({"max_steps": 2}, "max_steps"),
+        ({"fold_retries": -1}, "fold_retries"),
+        ({"checkpoint": 0.5}, "checkpoint"),
+        ({"checkpoint": True, "method": "lagrangian"}, "checkpoint"),
+        ({"num_steps": 0}, "num_steps"),
+        ({"tol": 0.0}, "tol"),
+        ({"max_iter": 0}, "max_iter"),
+        ({"lr": -1.0}, "lr"),
+    ],
+)
+def test_bad_arguments_name_themselves(kwargs, match):
+    img = torch.rand(1, 1, 16, 16)
+    with pytest.raises(ValueError, match=match):
+        register(img, img, METRIC, **kwargs)
+
+
+def _bspline_pair(shape, mesh=6, displacement=2.0, seed=0):
+    """MNI slice at ``shape`` and a SimpleITK B-spline deformation of it (random control points)."""
+    sitk = pytest.importorskip("SimpleITK")
+    from monai_igg.data.template import load_template
+
+    img = load_template(2, size=shape, keys=("image",))["image"].as_tensor()[0].numpy().astype(np.float64)
+    moving = sitk.GetImageFromArray(img.T.copy())  # SimpleITK indexes (x, y): the array axes reversed
+    transform = sitk.BSplineTransformInitializer(moving, [mesh, mesh], 3)
+    rng = np.random.default_rng(seed)
+    transform.SetParameters(rng.normal(0.0, displacement / 2.0, len(transform.GetParameters())).tolist())
+    warped = sitk.GetArrayFromImage(sitk.Resample(moving, moving, transform, sitk.sitkLinear, 0.0)).T
+    return torch.from_numpy(img).float()[None, None], torch.from_numpy(warped.copy()).float()[None, None]
+
+
+@pytest.mark.slow
+def test_real_bspline_pair_registers_without_folding():
+    src, tgt = _bspline_pair((128, 112))
+    res = register(src, tgt, sigma=0.02)
+    assert int((res.detjac <= 0).sum()) == 0
+    # measured 0.110 (ANTs SyN with its defaults: 0.179 on the same pair)
+    assert _residual(res, src, tgt) < 0.15
