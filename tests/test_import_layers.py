@@ -18,7 +18,8 @@ ALLOWED = {
     "transforms": {"data", "networks"},
     "data": {"geodesic", "networks", "transforms"},
     "engines": {"geodesic", "losses", "metrics", "networks", "data", "transforms"},
-    "evaluation": {"geodesic", "losses", "metrics", "networks", "data", "transforms", "engines"},
+    "baselines": {"geodesic", "losses", "metrics", "networks", "data", "transforms", "engines"},
+    "evaluation": {"geodesic", "losses", "metrics", "networks", "data", "transforms", "engines", "baselines"},
 }
 
 

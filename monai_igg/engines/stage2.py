@@ -93,7 +93,7 @@ def _stage1_hint(state: Mapping, config: Any) -> str:
 
 
 def load_diffusion(checkpoint: str | os.PathLike, map_location: torch.device | str = "cpu",
-                   use_ema: bool = True) -> LatentGeodesicDiffusion:
+                   use_ema: bool = True, network_class: type = LatentGeodesicDiffusion) -> LatentGeodesicDiffusion:
     """Rebuild the diffusion network from a stage-2 checkpoint (``config`` + ``network`` [+ ``ema``]).
 
     Args:
@@ -101,6 +101,8 @@ def load_diffusion(checkpoint: str | os.PathLike, map_location: torch.device | s
             (``config`` + ``network`` only).
         map_location: device of the weights.
         use_ema: load the EMA weights (those used for sampling) when the checkpoint has them.
+        network_class: the :class:`LatentGeodesicDiffusion` (sub)class the file holds, rebuilt with its
+            ``from_config`` (e.g. the image-space baseline :class:`monai_igg.baselines.VideoDiffusionBaseline`).
 
     Returns:
         the model on ``map_location``, in eval mode.
@@ -118,7 +120,7 @@ def load_diffusion(checkpoint: str | os.PathLike, map_location: torch.device | s
             return {k[len(prefix):]: v for k, v in state["ema"].items() if k.startswith(prefix)}
         return state["network"]
 
-    model = load_network_checkpoint(checkpoint, LatentGeodesicDiffusion, "stage-2 (diffusion) checkpoint",
+    model = load_network_checkpoint(checkpoint, network_class, "stage-2 (diffusion) checkpoint",
                                     map_location=map_location, weights=weights, foreign_hint=_stage1_hint)
     return model.eval()  # type: ignore[return-value]
 

@@ -212,7 +212,7 @@ class LatentGeodesicDiffusion(nn.Module):
         self.num_train_timesteps = int(num_train_timesteps)
         self.schedule = str(schedule)
         self.prediction_type = str(prediction_type)
-        self.template_channels = self.image_channels * spatial_dims
+        self.template_channels = self.condition_channels()
         self.pad_multiple = 2 ** (len(channels) - 1)
 
         c, g, f = self.latent_channels, self.template_channels, self.num_frames
@@ -282,6 +282,11 @@ class LatentGeodesicDiffusion(nn.Module):
         self.register_buffer("covariate_range", rng)
 
     # ------------------------------------------------------------------ configuration
+    def condition_channels(self) -> int:
+        """Channels ``G`` of the template condition: the template gradient's ``image_channels * spatial_dims``
+        (a subclass with another template condition overrides this and :meth:`template_condition`)."""
+        return self.image_channels * self.spatial_dims
+
     @classmethod
     def from_config(cls, config: dict[str, Any]) -> LatentGeodesicDiffusion:
         """Rebuild a model from :attr:`config` (stored beside the weights in a checkpoint)."""

@@ -1,0 +1,447 @@
+"""Table 1 of the paper on the embedded cohorts: IGG against an image-space video diffusion model (VDM).
+
+``python -m monai_igg.evaluation table1 --output_dir DIR [--full] [--seed 0] [--datasets brain,plant]``
+
+Per dataset (the bundles' quick configurations: the same simulated cohort, seeds and held-out ``test`` split):
+
+1. **IGG** is loaded from the bundle's shipped weights through its ``inference.json`` + ``quick.json`` with MONAI's
+   ``ConfigParser`` (``models/model_autoencoder.pt``, ``models/model.pt``).
+2. **VDM** (:class:`~monai_igg.baselines.VideoDiffusionBaseline`) is trained with IGG's stage-2 trainer on the
+   training pairs' sequences (the template deformed along each pair's EPDiff geodesic at IGG's T), with the UNet,
+   scheduler, epochs and batch size of the bundle's stage 2 (``diffusion_config``, ``diffusion_training``); its
+   weights are written to ``DIR/models`` and reused by a later run. The CPU default folds ``p``-pixel patches into
+   channels (``patch_size``: 8 for the 64² brain, 4 for the 32² plant) so that the UNet runs on IGG's latent grid
+   (8²) at IGG's budget; ``--full`` (a GPU) trains the pixel-level model (``patch_size=1``).
+3. Both sample ``num_samples`` sequences per held-out template with its real instruction and covariates (same seed).
+4. Metrics (:mod:`monai_igg.metrics`), against the true sequences (the template deformed along the pair's true
+   geodesic; its last frame is the follow-up): the Fréchet sequence distance on Inception features (not FVD, see
+   :func:`~monai_igg.metrics.sequence_frechet_distance`), FID pooled over frames, KID, IS (NaN without a classifier
+   head on the shipped InceptionV3), SSIM per frame (mean over frames 1..T; frame 0 is the template for both
+   models) beside the template-only baseline, the topology-error rate of thresholded masks (frames 1..T against the
+   template), IGG's folded-voxel fraction, the dose-response Spearman rho and the coverage of the ``mean ± 2 std``
+   band.
+
+Outputs in ``DIR``: ``table1.json``, ``table1.md``, ``fig3_<dataset>.png`` (template, true target, IGG frames with
+DetJac, VDM frames) and ``band_reliability_<dataset>.png``. Generated frames are clipped to the data range
+``[0, 1]`` before scoring (IGG's warps never leave it; the VDM's pixels may).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from monai.config import PathLike
+from monai.utils import convert_to_tensor, set_determinism
+
+from monai_igg.baselines import VDMSampler, VideoDiffusionBaseline, frame_dataset, load_vdm
+from monai_igg.engines.bundle import export_diffusion, simulated_dataset_dir
+from monai_igg.engines.sampler import IGGSample, IGGSampler
+from monai_igg.engines.stage2 import build_stage2_trainer
+from monai_igg.evaluation.dose import spearman
+from monai_igg.metrics import (
+    InceptionFeatureExtractor,
+    band_coverage,
+    fid,
+    generation_metrics,
+    kid,
+    plot_band_reliability,
+    sequence_features,
+    ssim_per_frame,
+    topology_error_rate,
+)
+from monai_igg.networks.covariates import covariate_keys
+
+__all__ = ["TABLE1_DATASETS", "TABLE1_COLUMNS", "table1_settings", "run_table1", "write_table1"]
+
+logger = logging.getLogger(__name__)
+
+#: dataset name -> bundle folder, task, image-intensity threshold of its topology masks, dose covariate
+TABLE1_DATASETS: dict[str, dict[str, Any]] = {
+    "brain": {"bundle": "igg_brain_mri", "task": "brain", "mask_threshold": 0.3, "dose": "interval_years",
+              "dose_values": (0.5, 1.0, 2.0, 3.0, 4.0), "patch_size": 8},
+    "plant": {"bundle": "igg_plant", "task": "plant", "mask_threshold": 0.5, "dose": "interval_hours",
+              "dose_values": (8.0, 24.0, 48.0, 64.0), "patch_size": 4},
+}
+#: (key, header) of the columns of ``table1.md``
+TABLE1_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("sequence_frechet", "seq. Fréchet ↓"), ("fid", "FID ↓"), ("kid", "KID ↓"), ("ssim", "SSIM ↑"),
+    ("is", "IS ↑"), ("topology_error_rate", "topology err. ↓"), ("folding_fraction", "folding ↓"),
+    ("dose_rho", "dose ρ ↑"), ("band_coverage_2sd", "2σ coverage (nominal 0.954)"),
+)
+
+
+def table1_settings(full: bool = False) -> dict[str, Any]:
+    """Sampling and size settings of the CPU default and of ``--full``."""
+    if full:
+        return {"num_samples": 16, "num_inference_steps": 50, "max_pairs": None, "patch_size": 1,
+                "dose_templates": 8, "dose_samples": 4, "epochs_factor": 1.0}
+    return {"num_samples": 4, "num_inference_steps": 25, "max_pairs": None, "patch_size": None,
+            "dose_templates": 3, "dose_samples": 2, "epochs_factor": 1.0}
+
+
+def _bundle_parser(bundle_dir: Path, output_dir: Path) -> Any:
+    from monai.bundle import ConfigParser
+
+    parser = ConfigParser()
+    parser.read_config([str(bundle_dir / "configs" / "inference.json"), str(bundle_dir / "configs" / "quick.json")])
+    parser["bundle_root"] = str(bundle_dir)
+    parser["output_dir"] = str(output_dir)  # holds no trained weights: the shipped ones are read
+    return parser
+
+
+def _plain(x: Any) -> torch.Tensor:
+    return convert_to_tensor(x, track_meta=False).to(torch.float32)
+
+
+def _load_igg(parser: Any, device: torch.device) -> tuple[Any, Any, Any]:
+    from ignite.engine import Engine
+
+    parser["device"] = f"$torch.device('{device}')"
+    autoencoder = parser.get_parsed_content("autoencoder")
+    network = parser.get_parsed_content("network")
+    engine = Engine(lambda e, b: None)
+    parser.get_parsed_content("load_autoencoder_weights")(engine)
+    parser.get_parsed_content("load_diffusion_weights")(engine)
+    return autoencoder.eval(), network.eval(), parser.get_parsed_content("text_encoder")
+
+
+def _train_vdm(name: str, parser: Any, igg: Any, train_items: Sequence[Mapping], metric: Mapping[str, float],
+               text_encoder: Any, settings: Mapping[str, Any], out: Path, device: torch.device, seed: int,
+               max_epochs: int | None, register_kwargs: Mapping[str, Any]) -> tuple[VideoDiffusionBaseline, dict]:
+    cfg = parser.get_parsed_content("diffusion_config")
+    quick = json.loads((Path(parser["bundle_root"]) / "configs" / "quick.json").read_text())
+    training = quick["diffusion_training"]
+    patch = settings["patch_size"] or TABLE1_DATASETS[name]["patch_size"]
+    epochs = int(max_epochs if max_epochs is not None else training["max_epochs"])
+    num_steps = int(parser.get_parsed_content("num_steps"))
+    model_file = out / "models" / f"vdm_{name}_p{patch}_e{epochs}_s{seed}.pt"
+    specs = list(igg.covariate_embedding.specs) if igg.covariate_embedding is not None else None
+    frames = frame_dataset(train_items, metric, num_steps, text_encoder=text_encoder, covariates=specs,
+                           register_kwargs=register_kwargs, patch_size=patch,
+                           cache_file=out / "cache" / f"frames_{name}_training_p{patch}.pt",
+                           description={"dataset": name, "split": "training", "n": len(train_items)})
+    info = {"patch_size": patch, "epochs": epochs, "batch_size": int(training["batch_size"]),
+            "igg_stage2_epochs": int(training["max_epochs"]),
+            "training_pairs": len(frames), "model_file": str(model_file)}
+    if model_file.is_file():
+        info["wall_time_s"] = None
+        info["loaded"] = True
+        return load_vdm(model_file, map_location=device), info
+    set_determinism(seed=seed)
+    vdm = VideoDiffusionBaseline(
+        spatial_dims=igg.spatial_dims, num_frames=igg.num_frames, image_shape=igg.image_shape,
+        image_channels=igg.image_channels, patch_size=patch, text_embed_dim=igg.text_embed_dim, covariates=specs,
+        **{k: cfg[k] for k in ("cross_attention_dim", "max_text_tokens", "channels", "attention_levels",
+                               "num_res_blocks", "num_head_channels", "norm_num_groups", "template_drop_prob",
+                               "text_drop_prob", "num_train_timesteps", "schedule", "prediction_type",
+                               "context_to_timestep", "covariate_drop_prob")},
+    )
+    trainer = build_stage2_trainer(vdm, frames, device=device, max_epochs=epochs,
+                                   batch_size=int(training["batch_size"]), lr=float(training["lr"]),
+                                   weight_decay=float(training["weight_decay"]),
+                                   ema_decay=float(training["ema_decay"]), grad_clip=training["grad_clip"],
+                                   progress=False, resume=False)
+    start = time.perf_counter()
+    trainer.run()
+    info["wall_time_s"] = time.perf_counter() - start
+    info["loaded"] = False
+    info["final_loss"] = float(trainer.state.output[0]["loss"])
+    model_file.parent.mkdir(parents=True, exist_ok=True)
+    export_diffusion(trainer, model_file)
+    return load_vdm(model_file, map_location=device), info
+
+
+def _masks(frames: torch.Tensor, task: str, threshold: float) -> torch.Tensor:
+    """Binary masks ``(..., *S)`` of frames ``(..., C, *S)``: brain tissue / plant foreground above ``threshold``."""
+    return (frames.amax(-3) if task == "plant" else frames[..., 0, :, :]) > threshold
+
+
+def _topology(samples: torch.Tensor, templates: torch.Tensor, task: str, threshold: float) -> float:
+    """Mean topology-error rate over samples ``(N, K, T+1, C, *S)`` (frames 1..T) against their templates."""
+    rates = []
+    for i in range(samples.shape[0]):
+        ref = _masks(templates[i], task, threshold)
+        for k in range(samples.shape[1]):
+            rates.append(topology_error_rate(_masks(samples[i, k, 1:], task, threshold), ref))
+    return float(np.mean(rates))
+
+
+def _region_ratio(frames: torch.Tensor, template: torch.Tensor, region: torch.Tensor | None, task: str,
+                  threshold: float) -> torch.Tensor:
+    """Image-based area change of the dose region from the template to the last frame, ``(K,)``.
+
+    Plant: foreground pixels. Brain: dark (CSF) pixels inside the template's ventricle map dilated by 2 pixels (a
+    VDM has no deformation whose Jacobian could be read).
+    """
+    if task == "plant":
+        return _masks(frames[:, -1], task, threshold).flatten(1).sum(1) / _masks(template, task, threshold).sum()
+    import torch.nn.functional as F
+
+    roi = F.max_pool2d(region[None, None].float(), 5, stride=1, padding=2)[0, 0] > 0.5
+    dark = lambda x: ((x[..., 0, :, :] < threshold) & roi).flatten(-2).sum(-1).float()  # noqa: E731
+    return dark(frames[:, -1]) / dark(template[None]).clamp_min(1.0)
+
+
+def _dose_rho(sample_fn: Any, items: Sequence[Mapping], task: str, dose_key: str, dose_values: Sequence[float],
+              num_templates: int, num_samples: int, threshold: float) -> float:
+    """Spearman rho of the image-based region change against the requested dose, over templates and doses."""
+    from monai_igg.data.dataset import build_text
+
+    keys = covariate_keys(task)
+    seen: dict[str, Mapping] = {}
+    for it in items:
+        seen.setdefault(str(it.get("subject")), it)
+    doses, responses = [], []
+    for it in list(seen.values())[:num_templates]:
+        src = _plain(it["source"])
+        region = _plain(it["source_ventricles"])[0] if task == "brain" and "source_ventricles" in it else None
+        if task == "brain" and region is None:
+            continue
+        for d in dose_values:
+            meta = {k: it[k] for k in keys if it.get(k) is not None}
+            meta[dose_key] = float(d)
+            text = build_text({**it, **meta, "text": None}, task=task)
+            frames = sample_fn(src[None], [text], [meta], num_samples)[0]  # (K, T+1, C, *S)
+            resp = _region_ratio(frames.clamp(0, 1), src, region, task, threshold)
+            doses += [float(d)] * len(resp)
+            responses += resp.tolist()
+    return spearman(doses, responses) if len(set(doses)) > 1 else float("nan")
+
+
+def _figure(path: Path, name: str, truth: torch.Tensor, igg: torch.Tensor, detjac: torch.Tensor,
+            vdm: torch.Tensor) -> None:
+    """Fig. 3 style, one pair: rows true sequence (frame 0 the template, the last the follow-up) | IGG frames |
+    IGG DetJac | VDM frames; sequences ``(T+1, C, *S)``, DetJac ``(T+1, 1, *S)``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    t = truth.shape[0]
+    fig = Figure(figsize=(1.6 * t, 1.7 * 4 + 0.4), dpi=110)
+    FigureCanvasAgg(fig)
+    show = lambda x: x.permute(1, 2, 0).clamp(0, 1).numpy() if x.shape[0] == 3 else x[0].clamp(0, 1).numpy()  # noqa: E731
+    rows = [("true", truth), ("IGG", igg), ("IGG DetJac", detjac), ("VDM", vdm)]
+    for r, (label, seq) in enumerate(rows):
+        for k in range(t):
+            ax = fig.add_subplot(len(rows), t, r * t + k + 1)
+            if label == "IGG DetJac":
+                im = ax.imshow(seq[k, 0].numpy(), cmap="coolwarm", vmin=0.5, vmax=1.5)
+            else:
+                ax.imshow(show(seq[k]), cmap="gray", vmin=0, vmax=1)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if k == 0:
+                ax.set_ylabel(label, fontsize=8)
+            if r == 0:
+                ax.set_title(f"t = {k}/{t - 1}", fontsize=8)
+    fig.colorbar(im, ax=fig.axes[2 * t:3 * t], shrink=0.8, label="DetJac")
+    fig.suptitle(f"{name}: frame 0 is the template; the last true frame is the follow-up", fontsize=9)
+    fig.savefig(path, format="png")
+
+
+def _row(gen: Mapping[str, Any], ssim: Mapping[str, Any], topo: float, folding: float | None, rho: float,
+         cover: Mapping[str, Any], wall: float | None) -> dict[str, Any]:
+    frames = slice(1, None)  # frame 0 is the template for both models
+    k2 = cover["ks"].index(2.0)
+    return {
+        "sequence_frechet": gen["sequence_frechet"], "fid": gen["fid"], "fid_per_frame": gen["fid_per_frame"],
+        "kid": gen["kid_mean"], "kid_std": gen["kid_std"], "is": gen["is_mean"], "is_std": gen["is_std"],
+        "ssim": float(np.mean(ssim["ssim_mean"][frames])), "ssim_std": float(np.mean(ssim["ssim_std"][frames])),
+        "ssim_per_frame": ssim["ssim_mean"],
+        "template_ssim": float(np.mean(ssim["template_ssim_mean"][frames])),
+        "topology_error_rate": topo, "folding_fraction": folding, "dose_rho": rho,
+        "band_coverage_2sd": cover["coverage"][k2], "band_coverage": cover,
+        "train_wall_time_s": wall,
+    }
+
+
+def run_table1(
+    output_dir: PathLike,
+    full: bool = False,
+    seed: int = 0,
+    datasets: Sequence[str] = ("brain", "plant"),
+    bundles_dir: PathLike | None = None,
+    device: Any = None,
+    num_samples: int | None = None,
+    max_pairs: int | None = None,
+    max_epochs: int | None = None,
+    num_inference_steps: int | None = None,
+    extractor: torch.nn.Module | None = None,
+    simulation_overrides: Mapping[str, Mapping[str, Any]] | None = None,
+    vdm_config_overrides: Mapping[str, Any] | None = None,
+    dose_templates: int | None = None,
+    register_kwargs: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Train / load both models per dataset, sample, score, and write ``table1.json`` / ``table1.md`` and figures.
+
+    Args:
+        output_dir: results folder (also holds the cohorts, caches and the VDM weights).
+        full: the GPU setting (pixel-level VDM, more samples and steps; :func:`table1_settings`).
+        seed: seed of training and sampling.
+        datasets: names of :data:`TABLE1_DATASETS`.
+        bundles_dir: the folder of the bundles (default: the repository's ``bundles``).
+        device: torch device (default CUDA if available).
+        num_samples, max_pairs, num_inference_steps, dose_templates: override the settings (tests use small ones).
+        max_epochs: override the VDM's epochs (default: the bundle's stage-2 epochs, IGG's budget).
+        extractor: the feature extractor (default :class:`InceptionFeatureExtractor`).
+        simulation_overrides: per dataset, entries replacing the bundle's ``simulation`` (tests: tiny cohorts).
+        vdm_config_overrides: entries replacing the bundle's ``diffusion_config`` for the VDM.
+        register_kwargs: LDDMM settings (:func:`monai_igg.geodesic.register`) of the pairs that store no ``v0``
+            (the plant cohort); default ``sigma=0.05, max_iter=100``.
+
+    Returns:
+        the table dict (also in ``table1.json``).
+
+    Raises:
+        ValueError: an unknown dataset name.
+    """
+    unknown = [d for d in datasets if d not in TABLE1_DATASETS]
+    if unknown:
+        raise ValueError(f"datasets must be among {sorted(TABLE1_DATASETS)}, got {list(datasets)}.")
+    out = Path(output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    bundles = Path(bundles_dir) if bundles_dir is not None else Path(__file__).resolve().parents[2] / "bundles"
+    device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+    settings = dict(table1_settings(full))
+    for key, value in (("num_samples", num_samples), ("max_pairs", max_pairs),
+                       ("num_inference_steps", num_inference_steps), ("dose_templates", dose_templates)):
+        if value is not None:
+            settings[key] = value
+    extractor = extractor if extractor is not None else InceptionFeatureExtractor(batch_size=32).to(device)
+    table: dict[str, Any] = {"settings": {**settings, "seed": seed, "full": full, "device": str(device)},
+                             "datasets": {}}
+    for name in datasets:
+        spec = TABLE1_DATASETS[name]
+        task, thr = spec["task"], spec["mask_threshold"]
+        bundle_dir = bundles / spec["bundle"]
+        parser = _bundle_parser(bundle_dir, out / "bundle_outputs" / name)
+        if vdm_config_overrides:
+            cfg = dict(parser["diffusion_config"])
+            cfg.update(vdm_config_overrides)
+            parser["diffusion_config"] = cfg
+        sim = dict(parser.get_parsed_content("simulation"))
+        sim.update((simulation_overrides or {}).get(name, {}))
+        data_dir = simulated_dataset_dir(out / "data" / name, task=task, **sim)
+        datalist = Path(data_dir) / "datalist.json"
+        from monai_igg.data import LongitudinalDataset
+
+        train = LongitudinalDataset(datalist, "training", task=task, load_ground_truth=True)
+        test = LongitudinalDataset(datalist, "test", task=task, load_ground_truth=True)
+        test_items = [test[i] for i in range(len(test) if settings["max_pairs"] is None
+                                               else min(len(test), settings["max_pairs"]))]
+        train_items = [train[i] for i in range(len(train))]
+        autoencoder, igg, text_encoder = _load_igg(parser, device)
+        logger.info("%s: IGG loaded from %s; %d training / %d held-out pairs", name, bundle_dir, len(train_items),
+                    len(test_items))
+        doc = json.loads(datalist.read_text())
+        metric = (doc.get("params") or {}).get("metric") or parser.get_parsed_content("metric")
+        reg = dict(register_kwargs) if register_kwargs is not None else {"sigma": 0.05, "max_iter": 100}
+        vdm, vdm_info = _train_vdm(name, parser, igg, train_items, metric, text_encoder, settings, out, device,
+                                   seed, max_epochs, reg)
+        logger.info("%s: VDM ready (%s)", name, vdm_info)
+        num_steps = int(parser.get_parsed_content("num_steps"))
+        truth_ds = frame_dataset(test_items, metric, num_steps, covariates=None, register_kwargs=reg,
+                                 cache_file=out / "cache" / f"frames_{name}_test.pt",
+                                 description={"dataset": name, "split": "test", "n": len(test_items)})
+        truth = truth_ds.targets.to(device)  # (N, T+1, C, *S)
+        src = torch.stack([_plain(i["source"]) for i in test_items]).to(device)
+        texts = [str(i.get("text") or "") for i in test_items]
+        keys = covariate_keys(task)
+        use_cov = igg.covariate_embedding is not None
+        covs = [{k: i[k] for k in keys if i.get(k) is not None} for i in test_items] if use_cov else None
+        k_s, steps = int(settings["num_samples"]), int(settings["num_inference_steps"])
+        gen = torch.Generator(device=device).manual_seed(seed)
+        igg_sampler = IGGSampler(autoencoder, igg, text_encoder, device=device, progress=False)
+        res = igg_sampler.sample(src, texts, covs, num_samples=k_s, num_inference_steps=steps, generator=gen)
+        n = src.shape[0]
+        igg_frames = res.images.reshape(n, k_s, *res.images.shape[1:]).clamp(0, 1)
+        gen = torch.Generator(device=device).manual_seed(seed)
+        vdm_sampler = VDMSampler(vdm, text_encoder, device=device)
+        vdm_frames = vdm_sampler.sample(src, texts, covs, num_samples=k_s, num_inference_steps=steps,
+                                        generator=gen).clamp(0, 1)
+        logger.info("%s: sampled %d x %d sequences of each model; scoring", name, n, k_s)
+        real_feats = sequence_features(truth, extractor)
+        mask = _masks(src, task, thr)[:, None]
+        win = min(7, *src.shape[2:])
+        rows: dict[str, Any] = {}
+        for model, frames in (("IGG", igg_frames), ("VDM", vdm_frames)):
+            flat = frames.flatten(0, 1)
+            g = generation_metrics(truth, flat, extractor, real_features=real_feats, seed=seed)
+            s = ssim_per_frame(flat, truth.repeat_interleave(k_s, 0), src.repeat_interleave(k_s, 0), win_size=win)
+            topo = _topology(frames, src, task, thr)
+            folding = float(res.folding_fraction.mean()) if model == "IGG" else None
+            sampler = igg_sampler if model == "IGG" else vdm_sampler
+
+            def sample_fn(t, tx, cv, k, sampler=sampler, use_cov=use_cov, steps=steps):
+                r = sampler.sample(t, tx, cv if use_cov else None, num_samples=k, num_inference_steps=steps,
+                                   generator=torch.Generator(device=device).manual_seed(seed + 1))
+                return r.images.reshape(t.shape[0], k, *r.images.shape[1:]) if isinstance(r, IGGSample) else r
+
+            rho = _dose_rho(sample_fn, test_items, task, spec["dose"], spec["dose_values"],
+                            int(settings["dose_templates"]), int(settings["dose_samples"]), thr)
+            cover = band_coverage(frames, truth, mask=mask) if k_s >= 2 else {"ks": [2.0], "coverage": [float("nan")]}
+            rows[model] = _row(g, s, topo, folding, rho, cover, vdm_info.get("wall_time_s") if model == "VDM" else None)
+        rows["IGG"]["train_wall_time_s"] = None  # loaded from the bundle's shipped weights
+        # identities of the metrics on this data: a set against itself (FID ~ 0, KID ~ 0 up to its unbiasedness)
+        few = igg_frames[: min(n, 8), 0]
+        igg_feats = sequence_features(few, extractor)["pool"].flatten(0, 1)
+        real_pool = real_feats["pool"].flatten(0, 1)
+        checks = {"fid_real_vs_real": float(fid(real_pool, real_pool)),
+                  "fid_igg_vs_igg": float(fid(igg_feats, igg_feats)),
+                  "kid_real_vs_real": float(kid(real_pool, real_pool, num_subsets=10,
+                                                subset_size=min(100, real_pool.shape[0]))[0])}
+        table["datasets"][name] = {"pairs": n, "samples_per_pair": k_s, "image_shape": list(src.shape[2:]),
+                                   "num_frames": int(truth.shape[1]), "vdm": vdm_info, "models": rows,
+                                   "template_ssim": rows["IGG"]["template_ssim"], "self_checks": checks}
+        _figure(out / f"fig3_{name}.png", name, truth[0].cpu(), igg_frames[0, 0].cpu(), res.detjac[0].cpu(),
+                vdm_frames[0, 0].cpu())
+        if k_s >= 2:
+            plot_band_reliability({m: rows[m]["band_coverage"] for m in rows}, out / f"band_reliability_{name}.png",
+                                  title=f"{name}: coverage of mean ± kσ")
+    write_table1(table, out)
+    return table
+
+
+def _fmt(value: Any, std: Any = None) -> str:
+    if value is None:
+        return "n/a"
+    if isinstance(value, float) and not np.isfinite(value):
+        return "n/a"
+    text = f"{value:.4g}"
+    return f"{text} ± {std:.2g}" if std is not None and np.isfinite(std) else text
+
+
+def write_table1(table: Mapping[str, Any], output_dir: PathLike) -> tuple[Path, Path]:
+    """Write ``table1.json`` and ``table1.md`` (one row per dataset and model) into ``output_dir``.
+
+    Returns:
+        the two paths.
+    """
+    out = Path(output_dir)
+    json_path = out / "table1.json"
+    json_path.write_text(json.dumps(table, indent=2, default=float))
+    lines = ["| dataset | model | " + " | ".join(h for _, h in TABLE1_COLUMNS) + " | VDM train wall time (s) |",
+             "|" + "---|" * (len(TABLE1_COLUMNS) + 3)]
+    for name, d in table["datasets"].items():
+        for model, r in d["models"].items():
+            cells = []
+            for key, _ in TABLE1_COLUMNS:
+                std = r.get(f"{key}_std") if key in ("kid", "ssim", "is") else None
+                cells.append(_fmt(r.get(key), std))
+            lines.append(f"| {name} | {model} | " + " | ".join(cells) + f" | {_fmt(r.get('train_wall_time_s'))} |")
+    lines.append("")
+    for name, d in table["datasets"].items():
+        lines.append(f"{name}: {d['pairs']} held-out pairs x {d['samples_per_pair']} samples, frames "
+                     f"{d['num_frames']} of {d['image_shape']}; template-only SSIM {d['template_ssim']:.4g}; VDM "
+                     f"patch size {d['vdm']['patch_size']}, {d['vdm']['epochs']} epochs, batch "
+                     f"{d['vdm']['batch_size']} (IGG's stage 2: {d['vdm']['igg_stage2_epochs']} epochs, the same "
+                     f"batch; its training time is not measured here: IGG is loaded from the bundle's weights).")
+    md_path = out / "table1.md"
+    md_path.write_text("\n".join(lines) + "\n")
+    return json_path, md_path

@@ -1,0 +1,70 @@
+"""Table 1 end to end at tiny size (plant cohort, the shipped IGG weights, a VDM trained for one epoch): the files,
+their structure and the metric identities. Which model wins is not asserted."""
+
+import json
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from monai_igg.evaluation.__main__ import main
+from monai_igg.evaluation.table1 import TABLE1_COLUMNS, run_table1
+
+
+class PooledFeatures(nn.Module):
+    """A small deterministic stand-in for InceptionV3 (``{"pool", "logits"}`` of ``(N, C, H, W)``): block means
+    and their squares, and softmax-able logits, so that the table runs in seconds."""
+
+    def forward(self, images, data_range=1.0):
+        x = images.mean(1, keepdim=True) / data_range
+        f = torch.nn.functional.adaptive_avg_pool2d(x, 4).flatten(1)
+        return {"pool": torch.cat([f, f**2], 1), "logits": 4.0 * f[:, :5]}
+
+
+# a few LDDMM iterations and one VDM epoch: the test checks the plumbing and the identities, not the models
+TINY = {"datasets": ["plant"], "num_samples": 2, "max_pairs": 3, "max_epochs": 1, "num_inference_steps": 3,
+        "dose_templates": 1, "extractor": PooledFeatures(), "device": "cpu",
+        "register_kwargs": {"sigma": 0.05, "max_iter": 10}}
+
+
+@pytest.mark.slow
+def test_table1_end_to_end(tmp_path):
+    table = run_table1(tmp_path, **TINY)
+    assert (tmp_path / "table1.json").is_file() and (tmp_path / "fig3_plant.png").stat().st_size > 0
+    assert (tmp_path / "band_reliability_plant.png").is_file()
+    on_disk = json.loads((tmp_path / "table1.json").read_text())
+    assert set(on_disk["datasets"]) == {"plant"} and on_disk["settings"]["seed"] == 0
+    d = table["datasets"]["plant"]
+    assert d["pairs"] == 3 and d["samples_per_pair"] == 2 and d["vdm"]["epochs"] == 1
+    assert set(d["models"]) == {"IGG", "VDM"}
+    for model, row in d["models"].items():
+        for key, _ in TABLE1_COLUMNS:
+            assert key in row, (model, key)
+        assert row["fid"] >= 0 and math.isfinite(row["fid"]) and len(row["fid_per_frame"]) == d["num_frames"]
+        assert row["sequence_frechet"] >= 0
+        assert -1 <= row["ssim"] <= 1 and 0 <= row["topology_error_rate"] <= 1
+        cover = row["band_coverage"]
+        assert cover["ks"] == [1.0, 2.0, 3.0] and all(0 <= c <= 1 for c in cover["coverage"])
+        assert cover["coverage"] == sorted(cover["coverage"])  # a wider band covers at least as much
+        assert row["is"] >= 1.0 - 1e-6  # exp(KL) >= 1
+    # frame 0 is the template for both models: its per-frame SSIM against the truth is 1
+    for row in d["models"].values():
+        assert row["ssim_per_frame"][0] == pytest.approx(1.0, abs=1e-5)
+    assert d["models"]["IGG"]["folding_fraction"] is not None and d["models"]["VDM"]["folding_fraction"] is None
+    assert d["models"]["IGG"]["template_ssim"] == d["models"]["VDM"]["template_ssim"]
+    # the metric identities on the table's own data
+    checks = d["self_checks"]
+    assert checks["fid_real_vs_real"] == pytest.approx(0.0, abs=1e-3)
+    assert checks["fid_igg_vs_igg"] == pytest.approx(0.0, abs=1e-3)
+    assert abs(checks["kid_real_vs_real"]) < 1e-3
+    md = (tmp_path / "table1.md").read_text()
+    assert "| plant | IGG |" in md and "| plant | VDM |" in md and "n/a" in md  # the VDM has no folding
+    # a second run reuses the trained VDM and the caches
+    again = run_table1(tmp_path, **TINY)
+    assert again["datasets"]["plant"]["vdm"]["loaded"] is True
+
+
+def test_cli_rejects_an_unknown_dataset(tmp_path, capsys):
+    assert main(["table1", "--output_dir", str(tmp_path), "--datasets", "mouse"]) == 2
+    assert "mouse" in capsys.readouterr().err
