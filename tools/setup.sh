@@ -12,4 +12,6 @@ if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
   .venv/bin/pip install --quiet "torch==${IGG_TORCH_VERSION:-2.13.0}"
 fi
 .venv/bin/pip install --quiet -e ".[all]"
+# the Jupyter kernel of this venv, for `jupyter lab` on tutorials/ (rewritten in place on every run)
+.venv/bin/python -m ipykernel install --sys-prefix --name monai-igg --display-name "monai-igg (.venv)" >/dev/null
 .venv/bin/python -c "import torch, monai, monai_igg; print(f'monai-igg {monai_igg.__version__}: torch {torch.__version__}, monai {monai.__version__}')"

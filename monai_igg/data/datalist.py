@@ -54,6 +54,7 @@ __all__ = [
     "validate_entry",
     "write_datalist",
     "load_longitudinal_datalist",
+    "load_datalist_splits",
     "split_subjects",
     "check_int",
     "check_real",
@@ -627,6 +628,41 @@ def load_longitudinal_datalist(
         entry["entry_index"] = i
         out.append(entry)
     return out
+
+
+def load_datalist_splits(
+    path: PathLike, splits: Sequence[str] = SPLITS, **kwargs: Any
+) -> dict[str, list[dict[str, Any]]]:
+    """Read and validate every split of a longitudinal datalist at once.
+
+    :func:`write_datalist` leaves empty ``validation`` / ``test`` lists out of the file (MONAI's
+    ``load_decathlon_datalist`` cannot read an empty ``test``), and :func:`load_longitudinal_datalist` refuses a
+    list the file does not hold; this reads the ``splits`` the file holds and gives ``[]`` for the others.
+
+    Args:
+        path: the JSON file.
+        splits: list keys to read (default :data:`SPLITS`: training, validation, test).
+        kwargs: :func:`load_longitudinal_datalist`'s other arguments (``task``, ``check_files`` ...).
+
+    Returns:
+        ``{split: entries}`` for every name in ``splits``, in that order (``[]`` where the file has no such list).
+
+    Raises:
+        ValueError: a bad file, or a file with none of ``splits`` (see :func:`load_longitudinal_datalist`).
+        FileNotFoundError: a missing file, or (with ``check_files``) a missing image.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"datalist '{path}' does not exist.")
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise ValueError(f"datalist '{path}' is not valid JSON: {e}") from e
+    present = [s for s in splits if isinstance(doc, dict) and s in doc]
+    if not present:
+        # the single-split reader gives the precise message (not an object, no such list ...)
+        load_longitudinal_datalist(path, next(iter(splits), "training"), **kwargs)
+    return {s: load_longitudinal_datalist(path, s, **kwargs) if s in present else [] for s in splits}
 
 
 def split_subjects(
