@@ -5,10 +5,14 @@ Images are read through MONAI's :class:`~monai.transforms.LoadImage` (so metadat
 or corrupt file (e.g. a truncated gzip stream) raises :class:`DataLoadError`, and NaN / Inf voxels raise
 :class:`DataLoadError` unless ``nan_policy="replace"`` is chosen explicitly.
 
-Vector fields and geodesics are stored as NIfTI "vector" images (intent code 1007): the spatial axes
+Scalar images are written through MONAI's :class:`~monai.data.NibabelWriter` (the writer behind
+:class:`~monai.transforms.SaveImage`). Vector fields and geodesics are stored as NIfTI "vector" images
+(intent code 1007): the spatial axes
 first (a 2D field gets a singleton third axis, as the NIfTI standard requires), then time on axis 4
 and the vector components on axis 5. In memory they are channel-first, as everywhere in monai-igg:
-a field is ``(D, *S)`` and a geodesic ``(T+1, D, *S)``.
+a field is ``(D, *S)`` and a geodesic ``(T+1, D, *S)``. They are written with nibabel directly: MONAI's
+writers treat every array as spatial (+ channel), and a ``(X, Y, 1, T, D)`` array written through
+``NibabelWriter`` comes back as ``(X, Y)``, losing the time and component axes.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import nibabel as nib
 import numpy as np
 import torch
 from monai.config import PathLike
-from monai.data import MetaTensor
+from monai.data import MetaTensor, NibabelWriter
 
 __all__ = [
     "DataLoadError",
@@ -159,10 +163,10 @@ def save_image(
     aff = np.eye(4) if affine is None else np.asarray(torch.as_tensor(affine, dtype=torch.float64))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    img = nib.Nifti1Image(np.ascontiguousarray(arr.astype(dtype)), aff)
-    img.header.set_sform(aff, code=2)
-    img.header.set_qform(aff, code=2)
-    nib.save(img, str(path))
+    writer = NibabelWriter(output_dtype=dtype)
+    writer.set_data_array(np.ascontiguousarray(arr), channel_dim=None)
+    writer.set_metadata({"affine": aff, "original_affine": aff}, resample=False)
+    writer.write(str(path), verbose=False)
     return path
 
 
