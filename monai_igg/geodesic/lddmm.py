@@ -402,6 +402,15 @@ def register(
     evaluations: list[int] = []
     rejected: list[int] = []
     retries: list[str] = []
+
+    def record(trace) -> bool:
+        """Append one optimisation run (a level or a retry) to the result's bookkeeping."""
+        history.extend(trace.history)
+        iterations.append(trace.iterations)
+        evaluations.append(trace.evaluations)
+        rejected.append(trace.rejected)
+        return bool(trace.converged)
+
     shapes = level_shapes(spatial, levels)
     cfl = float(courant)
     converged = False
@@ -416,11 +425,7 @@ def register(
                 src, tgt = (F.interpolate(x, size=shape, mode="area") for x in (source, target))
             lvl_metric = level_metric(fine_metric, spatial, shape)
             v, trace, modes_used = optimise(v, lvl_metric, shape, src, tgt, cfl)
-            history.extend(trace.history)
-            iterations.append(trace.iterations)
-            evaluations.append(trace.evaluations)
-            rejected.append(trace.rejected)
-            converged = trace.converged
+            converged = record(trace)
             if shape != spatial:
                 with torch.no_grad():
                     total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps_for(v, cfl), method)
@@ -452,11 +457,7 @@ def register(
             what.append(f"alpha {old:g} -> {fine_metric.alpha:g}")
         retries.append(f"min DetJac {float(detjac.min()):.3g} <= 0: registered again with " + ", ".join(what))
         v0, trace, modes_used = optimise(v0, fine_metric, spatial, source, target, cfl)
-        history.extend(trace.history)
-        iterations.append(trace.iterations)
-        evaluations.append(trace.evaluations)
-        rejected.append(trace.rejected)
-        converged = trace.converged
+        converged = record(trace)
         vs, phi, phi_inv, detjac, steps = finish(v0, fine_metric, cfl)
 
     with torch.no_grad():
