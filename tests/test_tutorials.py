@@ -6,9 +6,11 @@ The notebooks themselves are executed by nbmake (``--nbmake`` in the pytest opti
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import nbformat
@@ -74,9 +76,10 @@ def test_notebook_structure(name):
     # only the public API: names imported from monai_igg's subpackages, never from private modules
     sources = "\n".join(c.source for c in nb.cells if c.cell_type == "code")
     assert not re.search(r"monai_igg(\.\w+)*\._\w+", sources)
-    # no machine-specific paths in the committed text or outputs
+    # the outputs were executed in a checkout and a temporary folder: neither location may leak into the committed file
     text = nbformat.writes(nb)
-    assert "/tmp/" not in text and "/work/" not in text and "/home/" not in text
+    for place in (TUTORIALS.parent, Path(tempfile.gettempdir()), Path.home()):
+        assert f"{place.resolve()}{os.sep}" not in text, f"{name} names the folder {place}"
 
 
 # ---- public API that the tutorials showed was missing ------------------------------------------------------------
