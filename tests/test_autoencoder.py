@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from monai_igg.geodesic import FluidMetric, shoot
+from monai_igg.geodesic.spectral import fourier_downsample
 from monai_igg.networks.autoencoder import OUTPUT_KEYS, NeurEPDiffAutoencoder, fourier_upsample
 
 
@@ -141,6 +142,25 @@ def test_fourier_upsample_is_exact_for_band_limited_fields(small, big):
     torch.testing.assert_close(up.mean(), x.mean())
     with pytest.raises(ValueError, match="spatial_size"):
         fourier_upsample(x, small[:-1])
+
+
+@pytest.mark.parametrize("small,big", [((8, 10), (32, 40)), ((6, 5, 6), (12, 10, 12))])
+def test_fourier_downsample_is_the_band_projection(small, big):
+    x = torch.randn(2, 3, *big, dtype=torch.float64)
+    down = fourier_downsample(x, small)
+    assert down.shape == (2, 3, *small)
+    projected = fourier_upsample(down, big)
+    # idempotent and orthogonal: what it removes is orthogonal to what it keeps
+    torch.testing.assert_close(fourier_upsample(fourier_downsample(projected, small), big), projected)
+    assert abs(float((projected * (x - projected)).sum())) < 1e-9 * float(x.square().sum())
+    # a field of the band comes back exactly on the coarse grid, and the mean is kept
+    band = fourier_upsample(torch.randn(1, 2, *small, dtype=torch.float64), big)
+    torch.testing.assert_close(fourier_upsample(fourier_downsample(band, small), big), band)
+    torch.testing.assert_close(down.mean(), x.mean())
+    with pytest.raises(ValueError, match="spatial_size"):
+        fourier_downsample(x, big[:-1])
+    with pytest.raises(ValueError, match="spatial_size"):
+        fourier_downsample(x, tuple(n + 1 for n in big))
 
 
 def test_decoder_levels():

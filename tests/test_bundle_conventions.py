@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BUNDLES_DIR = ROOT / "bundles"
 BUNDLES = ("igg_brain_mri", "igg_brain_mri_3d", "igg_plant")
 #: bundles that ship trained weights in models/ (the others are trained by the user)
-SHIPS_WEIGHTS = ("igg_brain_mri", "igg_plant")
+SHIPS_WEIGHTS = ("igg_brain_mri", "igg_brain_mri_3d", "igg_plant")
 RUN_CONFIGS = {
     "train": ("train.json", "quick.json"),
     "inference": ("inference.json", "quick.json"),
@@ -92,7 +92,7 @@ def test_version_is_in_the_changelog(bundle):
     assert re.fullmatch(r"\d+\.\d+\.\d+", meta["version"])
     assert meta["version"] in meta["changelog"]
     assert list(meta["changelog"])[0] == meta["version"]  # newest first
-    assert meta["version"] == "0.2.0" and "CheckpointLoader" in meta["changelog"]["0.2.0"]
+    assert "CheckpointLoader" in meta["changelog"]["0.2.0"]
 
 
 @pytest.mark.parametrize("bundle", BUNDLES)

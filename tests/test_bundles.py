@@ -72,6 +72,8 @@ def _tiny(bundle: str) -> dict:
             "fno_layers": 1,
             "channels": [8, 8],
             "velocity_smoothing": 1.0,
+            "registration_features": False,
+            "registration_iterations": 1,
         },
         "autoencoder_training": {
             "schedule": [["autoencoder", 1], ["propagator", 1], ["joint", 1]],

@@ -172,6 +172,23 @@ def test_3d_cohort_and_cli(tmp_path):
     assert cli(["simulate-brain", "--out", str(out), "--size", "2"]) == 2  # bad size: clear error, exit 2
 
 
+def test_field_of_view_cohort_has_finer_voxels_and_its_own_hash(tmp_path):
+    common = dict(spatial_dims=3, size=16, num_subjects=1, seed=3, num_steps=4, method="euler",
+                  num_followups=(1, 1), fractions=(1.0, 0.0, 0.0))
+    whole = simulate_brain_cohort(tmp_path / "whole", **common)
+    boxed = simulate_brain_cohort(tmp_path / "boxed", field_of_view_mm=104, **common)
+    doc_whole, doc_boxed = json.loads(whole.read_text()), json.loads(boxed.read_text())
+    assert "field_of_view_mm" not in doc_whole["params"]  # cohorts cached before the option keep their hash
+    assert doc_boxed["params"]["field_of_view_mm"] == [104.0] * 3
+    assert doc_boxed["params_hash"] != doc_whole["params_hash"]
+    assert doc_whole["voxel_mm"] == pytest.approx(13.0) and doc_boxed["voxel_mm"] == pytest.approx(6.5)
+    (e,) = _entries(boxed)
+    assert _volume(e["target_ventricles"]) > _volume(e["source_ventricles"])
+    with pytest.raises(ValueError, match="field_of_view_mm"):
+        simulate_brain_cohort(tmp_path / "bad", field_of_view_mm=500, **common)
+    assert not (tmp_path / "bad").exists()
+
+
 def test_demo_pair():
     d = demo_pair(spatial_dims=2, size=64, seed=0, num_steps=4)
     assert d["source"].shape == d["target"].shape == (1, 64, 64)

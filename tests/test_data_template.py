@@ -95,3 +95,39 @@ def test_upsampling_is_allowed_and_smooth():
         return np.abs(np.diff(x, 2, axis=0)).mean() + np.abs(np.diff(x, 2, axis=1)).mean()
 
     assert curvature(img) < 0.6 * curvature(nearest)
+
+
+@pytest.mark.parametrize("spatial_dims,fov,voxel", [(2, 96, 1.0), (3, 52, 2.0)])
+def test_field_of_view_is_an_exact_box_around_the_ventricles(spatial_dims, fov, voxel):
+    full = load_template(spatial_dims, None, keys=("image", "ventricles"))
+    box = load_template(spatial_dims, None, keys=("image", "ventricles"), field_of_view_mm=fov)
+    n = int(fov / voxel)
+    assert box["image"].shape == (1,) + (n,) * spatial_dims
+    # the crop's affine places its first voxel where it sits in the full grid, and the values are that block's
+    origin = torch.linalg.solve(full["image"].affine.double(), box["image"].affine.double()[:, 3])[:spatial_dims]
+    start = [int(round(float(o))) for o in origin]
+    assert torch.allclose(origin, torch.tensor(start, dtype=torch.float64), atol=1e-6)
+    block = full["image"][(0, *[slice(s, s + n) for s in start])]
+    torch.testing.assert_close(box["image"][0], block)
+    # centred on the ventricles: the centroid of the whole ventricle map lies within a voxel of the box centre
+    vent = full["ventricles"][0].double()
+    grids = torch.meshgrid(*[torch.arange(k, dtype=torch.float64) for k in vent.shape], indexing="ij")
+    centroid = torch.stack([(g * vent).sum() / vent.sum() for g in grids])
+    assert float((centroid - (origin + (n - 1) / 2)).abs().max()) <= 1.0
+
+
+def test_field_of_view_sets_the_voxel_size_and_keeps_the_ventricles_visible():
+    coarse = load_template(3, 32, keys=("ventricles",))["ventricles"]
+    boxed = load_template(3, 32, keys=("ventricles",), field_of_view_mm=104)["ventricles"]
+    zooms = torch.linalg.norm(boxed.affine[:3, :3], dim=0)
+    assert torch.allclose(zooms.double(), torch.full((3,), 3.25, dtype=torch.float64))
+    # the same anatomy at half the voxel width covers about 2^3 as many voxels
+    assert int((boxed > 0.5).sum()) > 6 * int((coarse > 0.5).sum())
+
+
+def test_field_of_view_errors_name_the_argument():
+    with pytest.raises(ValueError, match="field_of_view_mm.*leaves the template"):
+        load_template(3, 32, field_of_view_mm=300)
+    for bad in (0, -5, "wide", (100, 100)):
+        with pytest.raises(ValueError, match="field_of_view_mm"):
+            load_template(3, 32, field_of_view_mm=bad)

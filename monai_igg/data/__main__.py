@@ -91,6 +91,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-followups", type=count, nargs=2, default=(1, 3), metavar=("MIN", "MAX"))
     p.add_argument("--noise-std", type=_number(0.0), default=0.01, help="Rician noise level (0: none)")
     p.add_argument("--no-velocities", action="store_true", help="do not write the full geodesics")
+    p.add_argument(
+        "--field-of-view-mm", type=float, default=None,
+        help="simulate in a box of this extent (mm) centred on the ventricles instead of the whole head",
+    )
     p.add_argument("--overwrite", action="store_true", help="regenerate even if a matching cohort exists")
     _add_split(p, 0.1, 0.1)
 
@@ -170,6 +174,7 @@ def _run(args) -> str:
             num_followups=tuple(args.num_followups),
             noise_std=args.noise_std,
             save_velocities=not args.no_velocities,
+            field_of_view_mm=args.field_of_view_mm,
             fractions=_fractions(args),
             overwrite=args.overwrite,
         )

@@ -285,6 +285,7 @@ def simulate_brain_cohort(
     fractions: Sequence[float] = (0.8, 0.1, 0.1),
     save_velocities: bool = True,
     overwrite: bool = False,
+    field_of_view_mm: float | Sequence[float] | None = None,
 ) -> Path:
     """Simulate (or reuse) a longitudinal cohort with ground truth; see the module docstring.
 
@@ -318,6 +319,9 @@ def simulate_brain_cohort(
         fractions: subject-level (training, validation, test) split, stratified by diagnosis.
         save_velocities: also write the full geodesic per follow-up (large in 3D).
         overwrite: regenerate even if ``out_dir`` holds a complete cohort with the same parameters.
+        field_of_view_mm: simulate in a box of this extent (mm) centred on the ventricles instead of the whole
+            208 mm head (see :func:`~monai_igg.data.template.load_template`); the grid's voxels are then
+            ``field_of_view_mm / size`` mm.
 
     Returns:
         path of ``datalist.json``.
@@ -410,6 +414,11 @@ def simulate_brain_cohort(
         "fractions": [float(f) for f in fractions],
         "save_velocities": save_velocities,
     }
+    if field_of_view_mm is not None:
+        # checked (and its box cut) before any work; only present when set, so older cohorts keep their hash
+        load_template(spatial_dims, size, keys=("mask",), field_of_view_mm=field_of_view_mm)
+        fov = [float(field_of_view_mm)] * spatial_dims if np.isscalar(field_of_view_mm) else list(field_of_view_mm)
+        params["field_of_view_mm"] = [float(f) for f in fov]
     phash = _params_hash(params)
     out = Path(out_dir)
     datalist = out / "datalist.json"
@@ -435,7 +444,10 @@ def _write_cohort(out: Path, params, phash, g, size, labels, probs, vent_rate, c
     datalist = out / "datalist.json"
     metric = g.FluidMetric(alpha=alpha, gamma=gamma, power=power)
     dtype = torch.float64  # simulate in double precision, write float32
-    tpl = load_template(spatial_dims, size, keys=("image", "mask", "ventricles", "gm"), dtype=dtype)
+    tpl = load_template(
+        spatial_dims, size, keys=("image", "mask", "ventricles", "gm"), dtype=dtype,
+        field_of_view_mm=params.get("field_of_view_mm"),
+    )
     affine = tpl["image"].affine.clone()
     voxel_mm = float(torch.linalg.norm(affine[:3, :3], dim=0)[:spatial_dims].mean())
     base = {k: v.as_tensor()[None] for k, v in tpl.items()}  # (1, 1, *S)

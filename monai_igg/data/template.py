@@ -107,14 +107,44 @@ def resize_to(image: MetaTensor, spatial_size: Sequence[int], binary: bool = Fal
     return out
 
 
+def _ventricle_box(field_of_view_mm, spatial_dims: int):
+    """``SpatialCrop`` of a ``field_of_view_mm`` box of the shipped grid, centred on the ventricles' centroid."""
+    from monai.transforms import SpatialCrop
+
+    fov = (field_of_view_mm,) * spatial_dims if np.isscalar(field_of_view_mm) else tuple(field_of_view_mm)
+    try:
+        fov = tuple(float(f) for f in fov)
+    except (TypeError, ValueError):
+        fov = ()
+    if len(fov) != spatial_dims or not all(np.isfinite(f) and f > 0 for f in fov):
+        raise ValueError(
+            f"`field_of_view_mm` must be a number > 0 or {spatial_dims} numbers > 0, got {field_of_view_mm!r}."
+        )
+    vent, affine = _read("ventricles", spatial_dims)
+    voxel_mm = np.linalg.norm(affine[:spatial_dims, :spatial_dims], axis=0)
+    counts = [int(round(f / v)) for f, v in zip(fov, voxel_mm)]
+    weights = vent / vent.sum()
+    centre = [float((weights * np.arange(n).reshape([-1 if a == d else 1 for a in range(spatial_dims)])).sum())
+              for d, n in enumerate(vent.shape)]
+    start = [int(round(c - n / 2)) for c, n in zip(centre, counts)]
+    if any(s < 0 or s + n > full for s, n, full in zip(start, counts, vent.shape)):
+        extent = [round(float(full * v), 1) for full, v in zip(vent.shape, voxel_mm)]
+        raise ValueError(
+            f"`field_of_view_mm` {field_of_view_mm!r} leaves the template ({extent} mm at {[round(float(v), 3) for v in voxel_mm]} mm "
+            f"voxels) around the ventricles' centre; use a smaller box."
+        )
+    return SpatialCrop(roi_start=start, roi_end=[s + n for s, n in zip(start, counts)])
+
+
 def load_template(
     spatial_dims: int = 2,
     size: int | Sequence[int] | None = None,
     keys: Sequence[str] = ("image", "mask", "ventricles", "gm"),
     dtype: torch.dtype = torch.float32,
     device: str | torch.device | None = None,
+    field_of_view_mm: float | Sequence[float] | None = None,
 ) -> dict[str, MetaTensor]:
-    """Load the embedded MNI template and its maps, resized to ``size``.
+    """Load the embedded MNI template and its maps, optionally cropped, resized to ``size``.
 
     Args:
         spatial_dims: 2 for the axial slice through the lateral ventricles, 3 for the volume.
@@ -125,12 +155,19 @@ def load_template(
             ``"csf"`` (tissue probabilities).
         dtype: floating dtype.
         device: torch device.
+        field_of_view_mm: extent (mm, one value or ``spatial_dims`` values) of a box centred on the lateral
+            ventricles, cut from the shipped grid before resizing; None keeps the whole grid. A small grid of
+            the whole head makes voxels too coarse to see the ventricles: at 32^3 the full 208 mm cube has
+            6.5 mm voxels, where the ventricles cover about 27 voxels at a contrast of 0.44 against 0.61 for
+            the brain, and their expansion moves no voxel by more than about half its width. A 104 mm box at
+            32^3 gives 3.25 mm voxels, the resolution of the 64^2 axial slice.
 
     Returns:
         dict key -> ``MetaTensor`` of shape ``(1, *size)`` whose ``affine`` maps voxels to MNI mm.
 
     Raises:
-        ValueError: bad ``spatial_dims``, ``size`` or ``keys``.
+        ValueError: bad ``spatial_dims``, ``size``, ``keys`` or ``field_of_view_mm`` (not positive, or a box
+            that leaves the shipped grid).
     """
     if spatial_dims not in (2, 3):
         raise ValueError(f"`spatial_dims` must be 2 or 3, got {spatial_dims!r}.")
@@ -138,11 +175,14 @@ def load_template(
     bad = [k for k in keys if k not in TEMPLATE_KEYS]
     if bad or not keys:
         raise ValueError(f"`keys` must be a non-empty subset of {TEMPLATE_KEYS}, got {keys!r}.")
+    crop = None if field_of_view_mm is None else _ventricle_box(field_of_view_mm, spatial_dims)
     out = {}
     for key in keys:
         data, affine = _read(key, spatial_dims)
-        target = _normalise_size(size, spatial_dims, data.shape)
         img = MetaTensor(torch.from_numpy(data.copy())[None].to(dtype), affine=torch.as_tensor(affine))
+        if crop is not None:
+            img = crop(img)  # MONAI's crop moves the affine's origin with the box
+        target = _normalise_size(size, spatial_dims, img.shape[1:])
         img = resize_to(img, target, binary=(key == "mask"))
         if key != "mask":
             img = img.clamp(0.0, 1.0)

@@ -16,12 +16,11 @@ import torch
 
 from monai_igg.geodesic.metric import FluidMetric
 
-__all__ = ["fourier_upsample", "metric_symbol"]
+__all__ = ["fourier_upsample", "fourier_downsample", "metric_symbol"]
 
 
-def _pad_spectrum(xf: torch.Tensor, small: tuple, size: tuple) -> torch.Tensor:
-    """Zero-pad an ``rfftn`` spectrum of grid ``small`` to the ``rfftn`` layout of grid ``size``."""
-    out = xf.new_zeros((*xf.shape[:2], *size[:-1], size[-1] // 2 + 1))
+def _spectrum_blocks(small: tuple, size: tuple) -> list:
+    """Pairs of index tuples (``rfftn`` of grid ``small``, ``rfftn`` of grid ``size``) of the shared frequencies."""
     per_axis = []
     for n, big in zip(small[:-1], size[:-1]):
         pos, neg = (n + 1) // 2, (n - 1) // 2  # k = 0..pos-1 and k = -neg..-1, no Nyquist
@@ -30,11 +29,50 @@ def _pad_spectrum(xf: torch.Tensor, small: tuple, size: tuple) -> torch.Tensor:
             blocks.append((slice(n - neg, n), slice(big - neg, big)))
         per_axis.append(blocks)
     last = (small[-1] + 1) // 2
-    for combo in itertools.product(*per_axis):
-        src = (slice(None), slice(None), *[c[0] for c in combo], slice(0, last))
-        dst = (slice(None), slice(None), *[c[1] for c in combo], slice(0, last))
+    return [
+        ((slice(None), slice(None), *[c[0] for c in combo], slice(0, last)),
+         (slice(None), slice(None), *[c[1] for c in combo], slice(0, last)))
+        for combo in itertools.product(*per_axis)
+    ]
+
+
+def _pad_spectrum(xf: torch.Tensor, small: tuple, size: tuple) -> torch.Tensor:
+    """Zero-pad an ``rfftn`` spectrum of grid ``small`` to the ``rfftn`` layout of grid ``size``."""
+    out = xf.new_zeros((*xf.shape[:2], *size[:-1], size[-1] // 2 + 1))
+    for src, dst in _spectrum_blocks(small, size):
         out[dst] = xf[src]
     return out
+
+
+def fourier_downsample(x: torch.Tensor, spatial_size: Sequence[int]) -> torch.Tensor:
+    """Band-limited restriction of a periodic field to a coarser grid (spectral truncation).
+
+    Keeps every frequency strictly below the coarse Nyquist frequency, so that
+    ``fourier_upsample(fourier_downsample(x, s), S)`` is the orthogonal projection of ``x`` onto that band
+    (idempotent), and a field already in the band comes back exactly.
+
+    Args:
+        x: ``(N, C, *S)`` real tensor.
+        spatial_size: target ``s`` with ``s[d] <= S[d]`` for every axis.
+
+    Returns:
+        ``(N, C, *s)``.
+
+    Raises:
+        ValueError: wrong number of axes or a target larger than ``x``.
+    """
+    size = tuple(x.shape[2:])
+    small = tuple(int(n) for n in spatial_size)
+    if len(size) != len(small) or any(a < 1 or a > b for a, b in zip(small, size)):
+        raise ValueError(f"spatial_size {small} must have {len(size)} entries in [1, input size {size}].")
+    if small == size:
+        return x
+    dims = tuple(range(2, x.ndim))
+    xf = torch.fft.rfftn(x, dim=dims)
+    out = xf.new_zeros((*xf.shape[:2], *small[:-1], small[-1] // 2 + 1))
+    for dst, src in _spectrum_blocks(small, size):
+        out[dst] = xf[src]
+    return torch.fft.irfftn(out * (math.prod(small) / math.prod(size)), s=small, dim=dims)
 
 
 def fourier_upsample(

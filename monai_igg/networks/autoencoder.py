@@ -34,8 +34,8 @@ import torch.nn as nn
 from monai.networks.blocks import ADN
 from monai.networks.layers import Conv
 
-from monai_igg.geodesic import FluidMetric, integrate, shoot, warp
-from monai_igg.geodesic.spectral import fourier_upsample, metric_symbol  # noqa: F401 (re-exported)
+from monai_igg.geodesic import FluidMetric, integrate, linearized_registration_step, shoot, warp
+from monai_igg.geodesic.spectral import fourier_downsample, fourier_upsample, metric_symbol  # noqa: F401 (re-exported)
 from monai_igg.networks.fno import LatentGeodesicPropagator
 
 __all__ = [
@@ -129,6 +129,8 @@ class NeurEPDiffEncoder(nn.Module):
         channels: feature channels per level (``log2(downsample)`` entries; one entry if 1).
         blocks_per_level: stride-1 blocks after each downsampling block.
         act, norm: see :class:`PeriodicConvBlock`.
+        extra_channels: channels of the optional ``features`` input concatenated after the pair (e.g. the
+            ``spatial_dims`` components of :func:`~monai_igg.geodesic.linearized_registration_step`).
     """
 
     def __init__(
@@ -141,13 +143,17 @@ class NeurEPDiffEncoder(nn.Module):
         blocks_per_level: int = 1,
         act: ActType = "GELU",
         norm: ActType = None,
+        extra_channels: int = 0,
     ) -> None:
         super().__init__()
         levels, chans = _resolve_channels(downsample, channels)
         if blocks_per_level < 0:
             raise ValueError(f"blocks_per_level must be >= 0, got {blocks_per_level}.")
+        if extra_channels < 0:
+            raise ValueError(f"extra_channels must be >= 0, got {extra_channels}.")
+        self.extra_channels = int(extra_channels)
         blocks: list[nn.Module] = []
-        prev = 2 * in_channels
+        prev = 2 * in_channels + self.extra_channels
         for i in range(max(levels, 1)):
             stride = 2 if levels > 0 else 1
             blocks.append(PeriodicConvBlock(spatial_dims, prev, chans[i], strides=stride, act=act, norm=norm))
@@ -158,9 +164,17 @@ class NeurEPDiffEncoder(nn.Module):
         self.features = nn.Sequential(*blocks)
         self.head = Conv[Conv.CONV, spatial_dims](prev, latent_channels, kernel_size=1)
 
-    def forward(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """(B, C_in, *S) x 2 -> (B, latent_channels, *S / downsample); validated by the autoencoder."""
-        return self.head(self.features(torch.cat([source, target], dim=1)))
+    def forward(self, source: torch.Tensor, target: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, C_in, *S) x 2 [+ (B, extra_channels, *S)] -> (B, latent_channels, *S / downsample).
+
+        Raises:
+            ValueError: ``features`` given without ``extra_channels``, or missing / of another channel count.
+        """
+        count = 0 if features is None else features.shape[1]
+        if count != self.extra_channels:
+            raise ValueError(f"features must have {self.extra_channels} channels, got {count}.")
+        inputs = [source, target] if features is None else [source, target, features.to(source.dtype)]
+        return self.head(self.features(torch.cat(inputs, dim=1)))
 
 
 class NeurEPDiffDecoder(nn.Module):
@@ -278,6 +292,16 @@ class NeurEPDiffAutoencoder(nn.Module):
         blocks_per_level: stride-1 convolution blocks per resolution level in encoder and decoder.
         act: activation of every block (smooth GELU by default).
         norm: optional normalisation of the encoder/decoder blocks (default none).
+        registration_features: start from the closed-form first step of LDDMM for the pair,
+            :func:`~monai_igg.geodesic.linearized_registration_step` (one FFT per pair), and learn corrections
+            to it. The encoder reads the step as ``spatial_dims`` more input channels, the first
+            ``spatial_dims`` latent channels carry its band-limited copy on the latent grid
+            (:func:`~monai_igg.geodesic.spectral.fourier_downsample`), and the decoder adds those channels back
+            at full resolution (:func:`fourier_upsample`). So ``z0`` stays the whole latent velocity (stage 2
+            samples it without any pair), and a freshly initialised network already returns the step, whose
+            direction and length follow the pair's motion. Without it the 32^3 encoder stayed on the plateau
+            where it returns about the same field for every pair.
+        registration_iterations: ``num_iterations`` of that step (each two FFTs and a warp per pair).
 
     Raises:
         ValueError: for unsupported ``spatial_dims``, a ``downsample`` that is not a power of two,
@@ -311,6 +335,8 @@ class NeurEPDiffAutoencoder(nn.Module):
         blocks_per_level: int = 1,
         act: ActType = "GELU",
         norm: ActType = None,
+        registration_features: bool = False,
+        registration_iterations: int = 1,
     ) -> None:
         super().__init__()
         if spatial_dims not in (2, 3):
@@ -354,9 +380,23 @@ class NeurEPDiffAutoencoder(nn.Module):
             "act": act,
             "norm": norm,
         }
+        self.registration_features = bool(registration_features)
+        if self.registration_features:
+            if latent_channels < spatial_dims:
+                raise ValueError(
+                    f"registration_features needs latent_channels >= spatial_dims={spatial_dims}, got {latent_channels}."
+                )
+            if isinstance(registration_iterations, bool) or not isinstance(registration_iterations, int) \
+                    or registration_iterations < 1:
+                raise ValueError(f"registration_iterations must be an integer >= 1, got {registration_iterations!r}.")
+            # only when set: the config of a default model, hence its checkpoints, stays as before the option
+            self.config["registration_features"] = True
+            self.config["registration_iterations"] = int(registration_iterations)
+        self.registration_iterations = int(registration_iterations)
         self.encoder = NeurEPDiffEncoder(
             spatial_dims, in_channels, latent_channels, downsample, channels=channels,
             blocks_per_level=blocks_per_level, act=act, norm=norm,
+            extra_channels=spatial_dims if self.registration_features else 0,
         )
         self.propagator = LatentGeodesicPropagator(
             spatial_dims, latent_channels, num_steps=num_steps, width=fno_width, modes=fno_modes,
@@ -435,7 +475,13 @@ class NeurEPDiffAutoencoder(nn.Module):
             ValueError: mismatched shapes, wrong channel count or rank, sizes not divisible by downsample.
         """
         self._check_pair(source, target)
-        return self.encoder(source, target)
+        if not self.registration_features:
+            return self.encoder(source, target)
+        step = linearized_registration_step(source, target.to(source.dtype), self.metric, self.registration_iterations)
+        z0 = self.encoder(source, target, step)
+        d = self.spatial_dims
+        carried = fourier_downsample(step.to(z0.dtype), z0.shape[2:])
+        return torch.cat([z0[:, :d] + carried, z0[:, d:]], dim=1)
 
     def propagate(self, z0: torch.Tensor, num_steps: int | None = None) -> torch.Tensor:
         """Latent geodesic by the FNO propagator.
@@ -464,11 +510,18 @@ class NeurEPDiffAutoencoder(nn.Module):
         """
         if isinstance(z, torch.Tensor) and z.ndim == self.spatial_dims + 2:
             self._check_latent(z, "z", sequence=False)
-            return self.decoder(z)
+            return self._decode(z)
         self._check_latent(z, "z", sequence=True)
         b, t = z.shape[:2]
-        v = self.decoder(z.reshape(b * t, *z.shape[2:]))
+        v = self._decode(z.reshape(b * t, *z.shape[2:]))
         return v.reshape(b, t, *v.shape[1:])
+
+    def _decode(self, z: torch.Tensor) -> torch.Tensor:
+        v = self.decoder(z)
+        if self.registration_features:
+            # the latent's velocity channels, brought back to full resolution (see ``registration_features``)
+            v = v + fourier_upsample(z[:, : self.spatial_dims], v.shape[2:])
+        return v
 
     def flow(self, source: torch.Tensor, velocities: torch.Tensor) -> dict[str, torch.Tensor]:
         """Integrate velocities and deform the source at every time point.

@@ -1,0 +1,13 @@
+# The trained weights of the quick 3D configuration are stored in this bundle's models/ folder; they have
+# no download location, so url is empty. The model zoo's download step (download_url) keeps a file that
+# exists and matches hash_val, and would fail for a listed file that is missing.
+# Update hash_val after replacing a file: python tools/update_bundle_release.py bundles/igg_brain_mri_3d
+large_files:
+  - path: "models/model_autoencoder.pt"
+    url: ""
+    hash_val: "6ac841057529d17a666474631791be95"
+    hash_type: "md5"
+  - path: "models/model.pt"
+    url: ""
+    hash_val: "54a56bbfa98291fbed83c122d9f0e125"
+    hash_type: "md5"
