@@ -469,7 +469,8 @@ class NeurEPDiffAutoencoder(nn.Module):
             target: target images of the same shape.
 
         Returns:
-            ``z0``: ``(B, latent_channels, *S / downsample)``.
+            ``z0``: ``(B, latent_channels, *S / downsample)``; with ``registration_features`` its first
+            ``spatial_dims`` channels include the band-limited linearised registration of the pair.
 
         Raises:
             ValueError: mismatched shapes, wrong channel count or rank, sizes not divisible by downsample.
