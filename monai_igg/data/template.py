@@ -129,8 +129,9 @@ def _ventricle_box(field_of_view_mm, spatial_dims: int):
     start = [int(round(c - n / 2)) for c, n in zip(centre, counts)]
     if any(s < 0 or s + n > full for s, n, full in zip(start, counts, vent.shape)):
         extent = [round(float(full * v), 1) for full, v in zip(vent.shape, voxel_mm)]
+        spacing = [round(float(v), 3) for v in voxel_mm]
         raise ValueError(
-            f"`field_of_view_mm` {field_of_view_mm!r} leaves the template ({extent} mm at {[round(float(v), 3) for v in voxel_mm]} mm "
+            f"`field_of_view_mm` {field_of_view_mm!r} leaves the template ({extent} mm at {spacing} mm "
             f"voxels) around the ventricles' centre; use a smaller box."
         )
     return SpatialCrop(roi_start=start, roi_end=[s + n for s, n in zip(start, counts)])

@@ -15,16 +15,12 @@ propagator     propagator (enc./dec. frozen)  --                                
 joint          all                            EPDiff shot from ``D(z0)`` (or learned path)  all three
 ============== ============================== ========================================== =========================
 
-One Adam optimiser holds all parameters (lr 5e-4, weight decay 1e-4 = the paper's ``Reg``,
-applied in the decoupled AdamW form);
-frozen parameters get no gradient (``set_to_none``), so Adam leaves them and their moments
-untouched. The stage is part of the trainer's ``state_dict`` (``engine.state.stage``), so MONAI's
-``CheckpointSaver`` / ``CheckpointLoader`` save and restore weights, optimiser, epoch and stage;
-:func:`build_stage1_trainer` resumes from the newest checkpoint in ``checkpoint_dir``.
-
-Batches are dicts with ``"source"`` and ``"target"`` images ``(B, C, *S)``. The schedule lives in
-:mod:`monai_igg.engines.stage1_schedule`, the validation in :mod:`monai_igg.engines.stage1_validation` (their
-names are re-exported here).
+One Adam optimiser holds all parameters (lr 5e-4, weight decay 1e-4 = the paper's ``Reg``, decoupled AdamW
+form); frozen parameters get no gradient (``set_to_none``), so Adam leaves them and their moments untouched.
+The stage is in the trainer's ``state_dict``, so MONAI's ``CheckpointSaver`` / ``CheckpointLoader`` restore
+weights, optimiser, epoch and stage; :func:`build_stage1_trainer` resumes from the newest checkpoint.
+Batches are dicts with ``"source"`` / ``"target"`` images ``(B, C, *S)``. Schedule and validation live in
+:mod:`~monai_igg.engines.stage1_schedule` and :mod:`~monai_igg.engines.stage1_validation` (re-exported here).
 """
 
 from __future__ import annotations
@@ -193,19 +189,16 @@ class Stage1Trainer(SupervisedTrainer):
             lets registration bend the learned path away from the geodesic).
         prepare_batch: ``(batch, device, non_blocking) -> (source, target)``; default :class:`PairPrepareBatch`.
         inferer: default :class:`Stage1Inferer` (``shooting_method``, ``joint_registration``).
-        identity_fraction: in stages with an image term, append ``ceil(identity_fraction * B)`` pairs
-            ``(s, s)`` of the batch's own sources. Their registration optimum is ``v0 = 0`` exactly, so they
-            teach the amortised map ``E, D`` to return no velocity for no change; without them it kept an
-            offset (``|v0(s, s)|`` about 3 voxels on the 64^2 quick cohort) that dominated the error of
-            small changes.
+        identity_fraction: in stages with an image term, append ``ceil(identity_fraction * B)`` pairs ``(s, s)``
+            of the batch's sources, whose optimum is ``v0 = 0``: without them ``E, D`` kept an offset (``|v0(s, s)|``
+            about 3 voxels on the 64^2 quick cohort) that dominated the error of small changes.
         grad_clip: optional max gradient norm (:class:`~monai_igg.engines.common.GradientClipHandler`).
         kwargs: further ``SupervisedTrainer`` arguments (``train_handlers``, ``accumulation_steps``, ``amp``,
             ``epoch_length``, ...).
 
-    The iteration output (``engine.state.output``) is a one-item list (the form of MONAI's decollated outputs,
-    so that ``from_engine(["loss"], first=True)``, e.g. of ``--tracking mlflow``, reads it) of a dict of detached
-    scalars: ``loss`` and the active terms among ``similarity``, ``energy``, ``geodesic``; ``engine.state.stage``
-    is the stage.
+    ``engine.state.output`` is a one-item list (MONAI's decollated form, read by ``from_engine(["loss"], first=True)``,
+    e.g. of ``--tracking mlflow``) of detached scalars: ``loss`` and the active ones of ``similarity``, ``energy``,
+    ``geodesic``; ``engine.state.stage`` is the stage.
 
     Raises:
         ValueError: a network or loss of another type, an invalid schedule, ``identity_fraction`` outside [0, 1].
@@ -399,11 +392,8 @@ def build_stage1_trainer(
         )
     net = _unwrap(network)
     network = network.to(device)
-    sched = Stage1Schedule(
-        schedule
-        if schedule is not None
-        else [("autoencoder", autoencoder_epochs), ("propagator", propagator_epochs), ("joint", joint_epochs)]
-    )
+    default = [("autoencoder", autoencoder_epochs), ("propagator", propagator_epochs), ("joint", joint_epochs)]
+    sched = Stage1Schedule(schedule if schedule is not None else default)
     if loss_function is None:
         loss_function = Stage1Loss(
             net.metric, sigma=sigma, energy_weight=energy_weight, eta=eta, geodesic_method=shooting_method,

@@ -11,8 +11,8 @@ from .epdiff import BAND_SHOOTING_METHODS, ENERGY_DRIFT_LIMIT, SHOOTING_METHODS,
 from .flash import band_energy, from_band, shoot_band, to_band
 from .flow import integrate
 from .interpolation import compose, sample_periodic, warp
-from .linearized import linearized_registration_step
 from .lddmm import OPTIMIZERS, RegistrationResult, register, registration_energy
+from .linearized import linearized_registration_step
 from .metric import FluidMetric
 from .registration_schedule import cfl_num_steps, default_levels, default_metric, default_modes
 from .spectral import fourier_upsample, metric_symbol

@@ -384,7 +384,8 @@ class NeurEPDiffAutoencoder(nn.Module):
         if self.registration_features:
             if latent_channels < spatial_dims:
                 raise ValueError(
-                    f"registration_features needs latent_channels >= spatial_dims={spatial_dims}, got {latent_channels}."
+                    f"registration_features needs latent_channels >= spatial_dims={spatial_dims}, "
+                    f"got {latent_channels}."
                 )
             if isinstance(registration_iterations, bool) or not isinstance(registration_iterations, int) \
                     or registration_iterations < 1:
