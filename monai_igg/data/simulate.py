@@ -69,7 +69,7 @@ from .datalist import (
     write_datalist,
 )
 from .io import save_field, save_image
-from .template import ASSETS_DIR, load_template
+from .template import ASSETS_DIR, load_template, ventricle_box
 
 __all__ = [
     "DEFAULT_VENTRICLE_RATE_MM",
@@ -415,10 +415,8 @@ def simulate_brain_cohort(
         "save_velocities": save_velocities,
     }
     if field_of_view_mm is not None:
-        # checked (and its box cut) before any work; only present when set, so older cohorts keep their hash
-        load_template(spatial_dims, size, keys=("mask",), field_of_view_mm=field_of_view_mm)
-        fov = [float(field_of_view_mm)] * spatial_dims if np.isscalar(field_of_view_mm) else list(field_of_view_mm)
-        params["field_of_view_mm"] = [float(f) for f in fov]
+        # checked before any work; only present when set, so older cohorts keep their hash
+        params["field_of_view_mm"] = list(ventricle_box(field_of_view_mm, spatial_dims)[1])
     phash = _params_hash(params)
     out = Path(out_dir)
     datalist = out / "datalist.json"

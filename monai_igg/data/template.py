@@ -107,8 +107,13 @@ def resize_to(image: MetaTensor, spatial_size: Sequence[int], binary: bool = Fal
     return out
 
 
-def _ventricle_box(field_of_view_mm, spatial_dims: int):
-    """``SpatialCrop`` of a ``field_of_view_mm`` box of the shipped grid, centred on the ventricles' centroid."""
+def ventricle_box(field_of_view_mm, spatial_dims: int) -> tuple:
+    """``SpatialCrop`` of a ``field_of_view_mm`` box of the shipped grid centred on the ventricles' centroid, and
+    the box's extent as ``spatial_dims`` floats (mm).
+
+    Raises:
+        ValueError: ``field_of_view_mm`` not one or ``spatial_dims`` numbers > 0, or a box that leaves the grid.
+    """
     from monai.transforms import SpatialCrop
 
     fov = (field_of_view_mm,) * spatial_dims if np.isscalar(field_of_view_mm) else tuple(field_of_view_mm)
@@ -134,7 +139,7 @@ def _ventricle_box(field_of_view_mm, spatial_dims: int):
             f"`field_of_view_mm` {field_of_view_mm!r} leaves the template ({extent} mm at {spacing} mm "
             f"voxels) around the ventricles' centre; use a smaller box."
         )
-    return SpatialCrop(roi_start=start, roi_end=[s + n for s, n in zip(start, counts)])
+    return SpatialCrop(roi_start=start, roi_end=[s + n for s, n in zip(start, counts)]), fov
 
 
 def load_template(
@@ -176,7 +181,7 @@ def load_template(
     bad = [k for k in keys if k not in TEMPLATE_KEYS]
     if bad or not keys:
         raise ValueError(f"`keys` must be a non-empty subset of {TEMPLATE_KEYS}, got {keys!r}.")
-    crop = None if field_of_view_mm is None else _ventricle_box(field_of_view_mm, spatial_dims)
+    crop = None if field_of_view_mm is None else ventricle_box(field_of_view_mm, spatial_dims)[0]
     out = {}
     for key in keys:
         data, affine = _read(key, spatial_dims)

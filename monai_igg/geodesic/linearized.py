@@ -1,4 +1,4 @@
-"""The linearised registration step: a closed-form first guess of ``v0`` for a pair, at the cost of one FFT.
+"""The linearised registration step: a closed-form first guess of ``v0`` for a pair, two FFTs per iteration.
 
 For a small velocity ``v`` the warped source is ``s o phi_1^-1 ~ s - grad(s) . v``, so the matching residual is
 ``r(v) ~ (s - f) - grad(s) . v``. At ``v = 0`` the gradient of ``||r||^2`` in the metric of ``V`` points along

@@ -293,7 +293,7 @@ class NeurEPDiffAutoencoder(nn.Module):
         act: activation of every block (smooth GELU by default).
         norm: optional normalisation of the encoder/decoder blocks (default none).
         registration_features: start from the closed-form first step of LDDMM for the pair,
-            :func:`~monai_igg.geodesic.linearized_registration_step` (one FFT per pair), and learn corrections
+            :func:`~monai_igg.geodesic.linearized_registration_step` (no shooting), and learn corrections
             to it. The encoder reads the step as ``spatial_dims`` more input channels, the first
             ``spatial_dims`` latent channels carry its band-limited copy on the latent grid
             (:func:`~monai_igg.geodesic.spectral.fourier_downsample`), and the decoder adds those channels back
