@@ -10,9 +10,12 @@
    the EPDiff geodesic shot from the decoded v0 (and, for scale, the error of the stationary
    path v_t = v0), the SSIM of the warped source vs the target along the learned path (and of
    the unregistered pair and of the numerical path), and the folding fraction.
-4. Times encode + propagate + decode against numerical shooting of the same v0
-   (``monai_igg.geodesic.shoot``, rk4 and euler, same T) at 128^2 batch 32 and 64^3 batch 1, in
-   the same process on the same device, and prints the ratios.
+4. Times the latent geodesic from ``z0`` (propagate + decode, on the decoder's band and at full resolution)
+   against decode + numerical shooting of the same ``v0`` (full-resolution RK4 and Euler, FLASH on the band,
+   same T) at 128^2 batch 32, 64^3 and 128^3 batch 1, in the same process on the same device, and prints the
+   ratios.
+5. With the shipped autoencoders of the 2D and 3D brain bundles (``--accuracy-bundles``), on their quick
+   cohorts' held-out pairs: the per-step error of the latent path and of FLASH against full-resolution RK4.
 
 Example::
 
@@ -78,6 +81,9 @@ def parse_args(argv=None):
     p.add_argument("--timing-only", action="store_true", help="skip training and accuracy")
     p.add_argument("--timing-repeats", type=int, default=3)
     p.add_argument("--no-3d-timing", action="store_true")
+    p.add_argument("--no-128-timing", action="store_true", help="skip the 128^3 case of the speed table")
+    p.add_argument("--accuracy-bundles", nargs="*", default=["igg_brain_mri", "igg_brain_mri_3d"],
+                   help="bundles whose shipped autoencoders give the per-step error on held-out pairs")
     return p.parse_args(argv)
 
 
@@ -110,29 +116,94 @@ def timeit(fn, device, repeats: int) -> float:
     return best
 
 
-def speed_table(cfg: dict, device, repeats: int, with_3d: bool) -> list:
+def speed_table(cfg: dict, device, repeats: int, with_3d: bool, with_128: bool = True) -> list:
+    """The latent geodesic from ``z0`` (what sampling does: stage 2 gives ``z0``) against shooting the decoded
+    ``v0``: ``propagate + decode`` on the decoder's band (:meth:`NeurEPDiffAutoencoder.decode` ``(band=True)``) and at
+    full resolution, against ``decode + shoot`` by full-resolution RK4 and Euler and by FLASH on the same band
+    (:func:`~monai_igg.geodesic.shoot_band`). Weights are a fresh model's (the cost does not depend on them)."""
+    from monai_igg.geodesic import shoot_band
+
     rows = []
     cases = [(2, (128, 128), 32)] + ([(3, (64, 64, 64), 1)] if with_3d else [])
+    cases += [(3, (128, 128, 128), 1)] if with_3d and with_128 else []
     for spatial_dims, shape, batch in cases:
         ae = NeurEPDiffAutoencoder.from_config({**cfg, "spatial_dims": spatial_dims}).to(device).eval()
         g = torch.Generator().manual_seed(0)
-        src = torch.rand(batch, 1, *shape, generator=g).to(device)
-        tgt = torch.rand(batch, 1, *shape, generator=g).to(device)
+        z0 = torch.randn(batch, *ae.latent_shape(shape), generator=g).to(device) * 0.1
+        t = ae.num_steps
 
-        def latent(ae=ae, src=src, tgt=tgt):
-            return ae.decode(ae.propagate(ae.encode(src, tgt)))
+        def latent_band(ae=ae, z0=z0):
+            return ae.decode(ae.propagate(z0), band=True)
 
-        with torch.no_grad():
-            v0 = latent()[:, 0].contiguous()
-        t_latent = timeit(latent, device, repeats)
-        row = {"case": f"{spatial_dims}D {'x'.join(map(str, shape))} batch {batch}", "latent_s": t_latent}
-        for method in ("rk4", "euler"):
-            t = timeit(lambda m=method, v0=v0, ae=ae: shoot(v0, ae.metric, num_steps=ae.num_steps, method=m),
-                       device, repeats)
-            row[f"shoot_{method}_s"] = t
-            row[f"speedup_{method}"] = t / t_latent
+        def latent_full(ae=ae, z0=z0):
+            return ae.decode(ae.propagate(z0))
+
+        def rk4(ae=ae, z0=z0, t=t):
+            return shoot(ae.decode(z0), ae.metric, num_steps=t, method="rk4")
+
+        def euler(ae=ae, z0=z0, t=t):
+            return shoot(ae.decode(z0), ae.metric, num_steps=t, method="euler")
+
+        def flash(ae=ae, z0=z0, shape=shape, t=t):
+            return shoot_band(ae.decode(z0, band=True), ae.metric, shape, num_steps=t, derivative="central")
+
+        row = {"case": f"{spatial_dims}D {'x'.join(map(str, shape))} batch {batch}",
+               "band_modes": list(ae.band_modes(shape))}
+        for name, fn in (("latent_band", latent_band), ("latent_full", latent_full), ("rk4", rk4),
+                         ("euler", euler), ("flash", flash)):
+            row[f"{name}_s"] = timeit(fn, device, repeats)
+        for name in ("rk4", "euler", "flash", "latent_full"):
+            row[f"{name}_over_latent_band"] = row[f"{name}_s"] / row["latent_band_s"]
         rows.append(row)
     return rows
+
+
+@torch.no_grad()
+def bundle_accuracy(bundle: str, cache: Path, device) -> dict:
+    """Per-step relative L2 error, on the held-out pairs of a bundle's quick cohort and with its shipped
+    autoencoder, of the latent path against full-resolution RK4 shot from the same decoded ``v0``, and of FLASH
+    on the decoder's band against the same RK4 (the accuracy side of :func:`speed_table`)."""
+    from monai.bundle import ConfigParser
+
+    from monai_igg.engines.bundle import simulated_dataset_dir
+    from monai_igg.engines.stage1 import load_autoencoder
+    from monai_igg.geodesic import shoot_band
+
+    root = Path(__file__).resolve().parents[1] / "bundles" / bundle
+    parser = ConfigParser()
+    parser.read_config([str(root / "configs" / "inference.json"), str(root / "configs" / "quick.json")])
+    parser["bundle_root"] = str(root)
+    sim = dict(parser.get_parsed_content("simulation"))
+    task = parser["task"]
+    datalist = Path(simulated_dataset_dir(cache / bundle, task=task, **sim)) / "datalist.json"
+    test = load_split(datalist, "test")
+    ae = load_autoencoder(root / "models" / "model_autoencoder.pt", map_location=device).eval()
+    lat, fl = [], []
+    for i in range(0, len(test["source"]), 8):
+        s, f = test["source"][i : i + 8].to(device), test["target"][i : i + 8].to(device)
+        z0 = ae.encode(s, f)
+        c = ae.decode(ae.propagate(z0), band=True)
+        v0 = ae.decode(z0)
+        ref = shoot(v0, ae.metric, num_steps=ae.num_steps, method="rk4")
+        size = tuple(s.shape[2:])
+        latent = from_band_path(c, size)
+        flash = from_band_path(shoot_band(ae.decode(z0, band=True), ae.metric, size, num_steps=ae.num_steps,
+                                          derivative="central"), size)
+        norm = ref.flatten(2).norm(dim=2)
+        lat.append((latent - ref).flatten(2).norm(dim=2) / norm)
+        fl.append((flash - ref).flatten(2).norm(dim=2) / norm)
+    lat_t, fl_t = torch.cat(lat), torch.cat(fl)
+    return {"bundle": bundle, "pairs": int(lat_t.shape[0]), "grid": list(test["source"].shape[2:]),
+            "band_modes": list(ae.band_modes(test["source"].shape[2:])),
+            "latent_vs_rk4_per_step": lat_t.mean(0).tolist(), "latent_vs_rk4_max": float(lat_t[:, 1:].max()),
+            "flash_vs_rk4_per_step": fl_t.mean(0).tolist(), "flash_vs_rk4_max": float(fl_t[:, 1:].max())}
+
+
+def from_band_path(c: torch.Tensor, size) -> torch.Tensor:
+    """``(B, T+1, D, *modes)`` band path -> ``(B, T+1, D, *S)``."""
+    from monai_igg.geodesic import from_band
+
+    return from_band(c.flatten(0, 1), size).reshape(*c.shape[:3], *size)
 
 
 @torch.no_grad()
@@ -239,21 +310,33 @@ def main(argv=None) -> dict:
             per_step={k: v.mean(0).tolist() for k, v in res.items() if v.ndim == 2},
             ssim_unregistered=float(res["ssim_unregistered"].mean()),
         )
-    # the paper's geometry for the timing: 128^2 -> 16^2 latents (downsample 8), 64^3 -> 8^3
+    # the paper's geometry for the timing: 128^2 -> 16^2 latents (downsample 8), 64^3 -> 8^3, 128^3 -> 16^3
     timing = {
         "default channels": {**cfg, "downsample": 8, "channels": None},
         "light channels (8, 16, 32)": {**cfg, "downsample": 8, "channels": [8, 16, 32]},
     }
     report["speed"] = {}
     for name, tcfg in timing.items():
-        rows = speed_table(tcfg, device, args.timing_repeats, not args.no_3d_timing)
-        print(f"\nspeed on {device}, {name}, downsample 8, T={args.num_steps} (best of {args.timing_repeats}; "
-              "latent = encode+propagate+decode, shoot = EPDiff from the same v0):")
+        rows = speed_table(tcfg, device, args.timing_repeats, not args.no_3d_timing, not args.no_128_timing)
+        print(f"\nspeed on {device}, {name}, downsample 8, T={args.num_steps} (best of {args.timing_repeats}), "
+              "from z0: latent = propagate + decode (band / full resolution), shoot = decode v0 + EPDiff:")
         for r in rows:
-            print(f"  {r['case']:>22s}: latent {r['latent_s'] * 1e3:8.1f} ms | "
-                  f"shoot rk4 {r['shoot_rk4_s'] * 1e3:8.1f} ms ({r['speedup_rk4']:5.1f}x) | "
-                  f"shoot euler {r['shoot_euler_s'] * 1e3:8.1f} ms ({r['speedup_euler']:5.1f}x)")
+            print(f"  {r['case']:>24s} (band {r['band_modes']}): latent band {r['latent_band_s'] * 1e3:8.1f} ms | "
+                  f"latent full {r['latent_full_s'] * 1e3:8.1f} ms ({r['latent_full_over_latent_band']:5.1f}x) | "
+                  f"rk4 {r['rk4_s'] * 1e3:8.1f} ms ({r['rk4_over_latent_band']:5.1f}x) | "
+                  f"euler {r['euler_s'] * 1e3:8.1f} ms ({r['euler_over_latent_band']:5.1f}x) | "
+                  f"flash {r['flash_s'] * 1e3:8.1f} ms ({r['flash_over_latent_band']:5.1f}x)")
         report["speed"][name] = rows
+    if args.accuracy_bundles:
+        report["accuracy"] = []
+        for bundle in args.accuracy_bundles:
+            acc = bundle_accuracy(bundle, out / "bundle_cohorts", device)
+            report["accuracy"].append(acc)
+            fmt = lambda xs: " ".join(f"{x:.3f}" for x in xs)  # noqa: E731
+            print(f"\n{bundle} ({acc['pairs']} held-out pairs at {acc['grid']}, band {acc['band_modes']}), "
+                  f"relative L2 against full-resolution RK4 per step t = 0..T:\n  latent path: "
+                  f"{fmt(acc['latent_vs_rk4_per_step'])} (max over pairs and steps {acc['latent_vs_rk4_max']:.3f})\n"
+                  f"  FLASH:       {fmt(acc['flash_vs_rk4_per_step'])} (max {acc['flash_vs_rk4_max']:.4f})")
     (out / "neurepdiff_report.json").write_text(json.dumps(report, indent=2, default=str))
     return report
 

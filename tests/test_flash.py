@@ -174,3 +174,31 @@ def test_bad_input_names_the_argument():
         shoot_band(c, METRIC, shape, num_steps=0)
     with pytest.raises(ValueError, match="spatial_size"):
         integrate(shoot_band(c, METRIC, shape, 2))
+
+
+@pytest.mark.parametrize("shape,modes", [((16, 12), (7, 6)), ((8, 10, 12), (5, 6, 7))])
+def test_band_symbol_is_the_metric_on_the_band(shape, modes):
+    from monai_igg.geodesic import band_symbol
+
+    c = to_band(smooth_field(shape, dtype=torch.float64), modes)
+    v = from_band(c, shape)
+    for exponent in (1.0, -1.0, 0.5):
+        sym = band_symbol(METRIC, modes, shape, exponent, dtype=torch.float64)
+        assert sym.shape == modes
+        torch.testing.assert_close(from_band(c * sym, shape), METRIC.apply(v, exponent))
+    with pytest.raises(ValueError, match="modes"):
+        band_symbol(METRIC, (40,) * len(shape), shape)
+
+
+def test_pad_band_keeps_the_field():
+    from monai_igg.geodesic import pad_band
+
+    shape = (16, 15)
+    for small in ((5, 4), (6, 7)):
+        c = to_band(smooth_field(shape, seed=2), small)
+        big = pad_band(c, (11, 10))
+        assert big.shape == (1, 2, 11, 10)
+        torch.testing.assert_close(from_band(big, shape), from_band(c, shape))
+        torch.testing.assert_close(to_band(from_band(big, shape), small), c)
+    with pytest.raises(ValueError, match="modes"):
+        pad_band(c, (3, 3))

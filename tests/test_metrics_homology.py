@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from monai_igg.metrics import TopologyErrorMetric, betti_numbers, frame_betti_numbers, topology_error_rate
+from monai_igg.metrics import (
+    TopologyErrorMetric,
+    betti_numbers,
+    frame_betti_numbers,
+    persistent_betti_numbers,
+    topology_error_rate,
+)
 
 pytest.importorskip("gudhi")
 
@@ -83,3 +89,50 @@ def test_topology_error_metric_cumulates_per_frame():
     np.testing.assert_allclose(metric.aggregate("mean_batch").numpy(), [0.0, 0.0, 1 / 3])
     with pytest.raises(ValueError, match="template"):
         metric(frames, template.expand(2, 24, 24))
+
+
+def _ring_image(n=32, level=0.8, seed=0, noise=0.0):
+    """A smooth ring of intensity ``level`` on a zero background (plus optional uniform noise)."""
+    r = _radius((n, n), (n / 2, n / 2))
+    img = level * np.exp(-((r - 8.0) ** 2) / 8.0)
+    if noise:
+        img = img + np.random.default_rng(seed).uniform(-noise, noise, img.shape)
+    return img
+
+
+def test_persistent_betti_numbers_of_a_thresholded_image():
+    img = _ring_image()
+    # tolerance 0: the Betti numbers of the mask (>= threshold)
+    assert persistent_betti_numbers(img, 0.4) == betti_numbers(img >= 0.4) == (1, 1)
+    # features must persist over threshold +- tolerance: the ring (peak 0.8) does from 0.6 down to 0.2
+    assert persistent_betti_numbers(img, 0.4, tolerance=0.2) == (1, 1)
+    # ... but not beyond its peak: nothing is present at 0.4 + 0.45
+    assert persistent_betti_numbers(img, 0.4, tolerance=0.45) == (0, 0)
+    # noise of amplitude 0.05 breaks a mask whose level it crosses into specks ...
+    noisy = _ring_image(noise=0.05)
+    assert betti_numbers(noisy >= 0.03)[0] > 5
+    # ... and cannot change the features that persist over a tolerance above it (stability of persistence)
+    for seed in range(5):
+        assert persistent_betti_numbers(_ring_image(noise=0.05, seed=seed), 0.4, tolerance=0.1) == (1, 1)
+    ball = (_radius((12, 12, 12), (6, 6, 6)) < 4).astype(float)
+    assert persistent_betti_numbers(ball, 0.5, 0.2) == (1, 0, 0)
+    with pytest.raises(ValueError, match="tolerance"):
+        persistent_betti_numbers(img, 0.4, tolerance=-1.0)
+    with pytest.raises(ValueError, match="2D or 3D"):
+        persistent_betti_numbers(img[0], 0.4)
+
+
+def test_topology_error_rate_of_intensity_frames():
+    template = _ring_image()
+    noisy = np.stack([_ring_image(noise=0.05, seed=s) for s in range(4)])
+    # persisting features only: noise below the tolerance changes nothing
+    assert topology_error_rate(noisy, template, threshold=0.4, tolerance=0.1) == 0.0
+    # a gap cut through the ring opens its loop in every frame
+    cut = noisy.copy()
+    cut[:, 14:18, :14] = 0.0  # across the ring at x = 8 +- 4
+    assert topology_error_rate(cut, template, threshold=0.4, tolerance=0.1) == 1.0
+    metric = TopologyErrorMetric(threshold=0.4, tolerance=0.1)
+    frames = torch.as_tensor(np.stack([noisy, cut]))[:, :, None].float()  # (B, T+1, 1, H, W)
+    ref = torch.as_tensor(np.stack([template, template]))[:, None].float()
+    metric(frames, ref)
+    assert metric.aggregate().item() == pytest.approx(0.5)

@@ -1,5 +1,5 @@
-"""Table 1 end to end at tiny size (plant cohort, the shipped IGG weights, a VDM trained for one epoch): the files,
-their structure and the metric identities. Which model wins is not asserted."""
+"""Table 1 end to end at tiny size (plant cohort, the shipped IGG autoencoder, IGG's stage 2 and both VDMs trained for
+one epoch): the files, their structure and the metric identities. Which model wins is not asserted."""
 
 import json
 import math
@@ -36,8 +36,12 @@ def test_table1_end_to_end(tmp_path):
     on_disk = json.loads((tmp_path / "table1.json").read_text())
     assert set(on_disk["datasets"]) == {"plant"} and on_disk["settings"]["seed"] == 0
     d = table["datasets"]["plant"]
-    assert d["pairs"] == 3 and d["samples_per_pair"] == 2 and d["vdm"]["epochs"] == 1
-    assert set(d["models"]) == {"IGG", "VDM"}
+    assert d["pairs"] == 3 and d["samples_per_pair"] == 2
+    assert set(d["vdm"]) == {"VDM", "VDM-residual"} and all(v["epochs"] == 1 for v in d["vdm"].values())
+    assert d["vdm"]["VDM-residual"]["residual"] is True and d["vdm"]["VDM"]["residual"] is False
+    assert d["igg"]["epochs"] == 1 and d["igg"]["loaded"] is False and d["igg"]["wall_time_s"] > 0
+    assert set(d["models"]) == {"IGG", "VDM", "VDM-residual"}
+    assert all(r["train_wall_time_s"] > 0 for r in d["models"].values())  # each stage 2 timed in this process
     for model, row in d["models"].items():
         for key, _ in TABLE1_COLUMNS:
             assert key in row, (model, key)
@@ -48,21 +52,24 @@ def test_table1_end_to_end(tmp_path):
         assert cover["ks"] == [1.0, 2.0, 3.0] and all(0 <= c <= 1 for c in cover["coverage"])
         assert cover["coverage"] == sorted(cover["coverage"])  # a wider band covers at least as much
         assert row["is"] >= 1.0 - 1e-6  # exp(KL) >= 1
-    # frame 0 is the template for both models: its per-frame SSIM against the truth is 1
+    # frame 0 is the template for every model: its per-frame SSIM against the truth is 1
     for row in d["models"].values():
         assert row["ssim_per_frame"][0] == pytest.approx(1.0, abs=1e-5)
     assert d["models"]["IGG"]["folding_fraction"] is not None and d["models"]["VDM"]["folding_fraction"] is None
     assert d["models"]["IGG"]["template_ssim"] == d["models"]["VDM"]["template_ssim"]
+    # the true sequences are deformations of the template: the persistent masks keep its topology
+    assert d["self_checks"]["topology_error_rate_truth"] == 0.0
     # the metric identities on the table's own data
     checks = d["self_checks"]
     assert checks["fid_real_vs_real"] == pytest.approx(0.0, abs=1e-3)
     assert checks["fid_igg_vs_igg"] == pytest.approx(0.0, abs=1e-3)
     assert abs(checks["kid_real_vs_real"]) < 1e-3
     md = (tmp_path / "table1.md").read_text()
-    assert "| plant | IGG |" in md and "| plant | VDM |" in md and "n/a" in md  # the VDM has no folding
-    # a second run reuses the trained VDM and the caches
-    again = run_table1(tmp_path, **TINY)
-    assert again["datasets"]["plant"]["vdm"]["loaded"] is True
+    assert "| plant | IGG |" in md and "| plant | VDM |" in md and "| plant | VDM-residual |" in md
+    assert "n/a" in md  # the VDMs have no folding
+    # a second run reuses the trained models and the caches
+    again = run_table1(tmp_path, **TINY)["datasets"]["plant"]
+    assert again["igg"]["loaded"] is True and all(v["loaded"] is True for v in again["vdm"].values())
 
 
 def test_cli_rejects_an_unknown_dataset(tmp_path, capsys):

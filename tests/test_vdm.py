@@ -200,3 +200,43 @@ def test_bad_input_errors():
         VDMSampler(other)
     with pytest.raises(ValueError, match="num_samples"):
         net.sample(torch.rand(1, 16, 16), num_samples=0)
+
+
+def test_residual_codec_and_model_generate_around_the_template(tmp_path):
+    codec = ImageSpaceCodec(1, 4, patch_size=4, residual=True)
+    data = items(4)
+    base = frame_dataset(data, METRIC, 4, covariates=DEFAULT_COVARIATES, patch_size=4, residual=True)
+    plain = frame_dataset(data, METRIC, 4, covariates=DEFAULT_COVARIATES, patch_size=4)
+    torch.testing.assert_close(base.targets, plain.targets)  # the same sequences ...
+    # ... stored as their change from the template: frame 0 is exactly zero, and decode + template gives them back
+    assert base.latents[:, 0].abs().max() == 0
+    torch.testing.assert_close(codec.decode(base.latents) + base.templates[:, None], base.targets)
+    net = vdm(patch=4, frames=5, residual=True)
+    assert net.config["residual"] is True and "residual" not in vdm(patch=4, frames=5).config
+    with pytest.raises(ValueError, match="templates"):
+        net.fit_normalization(base.latents)
+    trainer = build_stage2_trainer(net, base.subset(list(range(4)) * 4), max_epochs=1, batch_size=2, lr=3e-3,
+                                   progress=False, train_handlers=[])
+    trainer.run()
+    # the template condition is normalised with the templates' own statistics
+    assert float(net.template_shift) == pytest.approx(float(base.templates.mean()), rel=1e-5)
+    back = load_vdm(export_diffusion(trainer, tmp_path / "vdmr.pt"))
+    assert back.residual and float(back.template_shift) == pytest.approx(float(net.template_shift))
+    frames = back.sample(base.templates[:2], None, base.covariates[:2], num_samples=2, num_inference_steps=4,
+                         generator=torch.Generator().manual_seed(0))
+    assert frames.shape == (2, 2, 5, 1, 16, 16)
+    # samples are the template plus a generated change, whose size the training data bound (clip_latents)
+    change = (frames - base.templates[:2, None, None]).abs().amax()
+    assert float(change) <= 1.25 * float(base.latents.abs().max()) * 2 + 1e-6
+    assert torch.equal(frames[:, :, 0], base.templates[:2, None].expand(-1, 2, -1, -1, -1))
+
+
+def test_geodesic_frames_take_enough_steps_for_a_large_velocity():
+    g = torch.Generator().manual_seed(4)
+    src = torch.rand(1, 1, 32, 32, generator=g)
+    v0 = METRIC.random_velocity(1, (32, 32), max_displacement=6.0, generator=g)
+    # two steps of 3 voxels each are beyond the integrator; the frames use 2 r steps, r from the CFL rule
+    frames = geodesic_frames(src, v0, METRIC, num_steps=2)
+    _, phi_inv = integrate(shoot(v0, METRIC, num_steps=12))
+    torch.testing.assert_close(frames[:, 1], warp(src, phi_inv[:, 6]))
+    torch.testing.assert_close(frames[:, 2], warp(src, phi_inv[:, 12]))

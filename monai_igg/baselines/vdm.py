@@ -59,6 +59,10 @@ class VideoDiffusionBaseline(LatentGeodesicDiffusion):
             attention_levels, num_res_blocks, num_head_channels, norm_num_groups, transformer_num_layers,
             resblock_updown, template_drop_prob, text_drop_prob, num_train_timesteps, schedule, prediction_type,
             context_to_timestep, covariate_drop_prob: as in :class:`LatentGeodesicDiffusion`.
+        residual: model the change of each frame from the template, ``frame_k - template`` (the template is
+            still given as the condition, normalised with its own statistics), instead of the frames. Still a
+            generator of pixels, with no deformation behind them; it starts from the template where the plain
+            model must first learn to copy it, so it is the stronger baseline at a small training budget.
 
     Raises:
         ValueError: ``image_shape`` not divisible by ``patch_size``, or the errors of
@@ -91,6 +95,7 @@ class VideoDiffusionBaseline(LatentGeodesicDiffusion):
         prediction_type: str = "v_prediction",
         context_to_timestep: bool = False,
         covariate_drop_prob: float = 0.0,
+        residual: bool = False,
     ) -> None:
         image_shape = tuple(int(s) for s in image_shape)
         if isinstance(patch_size, bool) or not isinstance(patch_size, int) or patch_size < 1:
@@ -124,6 +129,11 @@ class VideoDiffusionBaseline(LatentGeodesicDiffusion):
                 "text_drop_prob", "num_train_timesteps", "schedule", "prediction_type", "context_to_timestep",
                 "covariate_drop_prob")},
         }
+        self.residual = bool(residual)
+        if self.residual:
+            # only then: the config and state dict of a plain model stay as they were
+            self.config["residual"] = True
+            self.register_buffer("template_shift", torch.zeros(()))
 
     def condition_channels(self) -> int:
         """The (patchified) template image itself is the condition: as many channels as a frame."""
@@ -141,8 +151,9 @@ class VideoDiffusionBaseline(LatentGeodesicDiffusion):
         Args:
             latents: training frame sequences ``(N, T+1, C p^D, *S / p)`` (patchified, as
                 :class:`ImageSpaceCodec` gives them).
-            templates: optional ``(N, C, *S)``, only checked: the template is normalised with the frames'
-                statistics, since it is frame 0 of its own sequence.
+            templates: ``(N, C, *S)``: only checked for a plain model, whose template is normalised with the
+                frames' statistics, since it is frame 0 of its own sequence; required for a ``residual`` one, whose
+                template condition takes the templates' mean and std.
             eps: floor of the scales.
             covariates: optional ``(N, K)`` training covariates (their ranges are stored).
 
@@ -151,12 +162,22 @@ class VideoDiffusionBaseline(LatentGeodesicDiffusion):
         """
         if templates is not None:
             self._check_template(templates)
+        elif self.residual:
+            raise ValueError("a residual VideoDiffusionBaseline normalises its template condition with the "
+                             "templates' statistics: pass `templates`.")
         super().fit_normalization(latents, None, eps=eps, covariates=covariates)
+        if self.residual:
+            t = templates.to(self.template_shift)
+            self.template_shift.copy_(t.mean())
+            self.template_scale.copy_(t.std().clamp_min(eps))
 
     def template_condition(self, template: torch.Tensor) -> torch.Tensor:
-        """``(B, C, *S)`` template -> ``(B, C p^D, *S / p)``, patchified and normalised like the frames."""
+        """``(B, C, *S)`` template -> ``(B, C p^D, *S / p)``, patchified and normalised like the frames (with its
+        own statistics for a ``residual`` model)."""
         self._check_template(template)
         t = self.patchify(template.to(self.null_template))
+        if self.residual:
+            return (t - self.template_shift) / self.template_scale
         shape = (1, self.latent_channels) + (1,) * self.spatial_dims
         return (t - self.latent_shift.view(shape)) / self.latent_scale.view(shape)
 
@@ -215,12 +236,15 @@ class ImageSpaceCodec(nn.Module):
         patch_size: p (1: the frames as they are).
         description: anything that identifies how the frames were made (metric, integrator, data); it is part of
             :attr:`config`, so a cache written by :func:`compute_latents` is only reused for the same frames.
+        residual: ``encode`` gives ``frame_k - source`` (the data of a ``residual`` VDM); ``decode`` returns
+            that change, to which the sampler adds the template.
 
     Raises:
         ValueError: ``num_steps``, ``image_channels`` or ``patch_size`` < 1.
     """
 
-    def __init__(self, image_channels: int, num_steps: int, patch_size: int = 1, description: Any = None) -> None:
+    def __init__(self, image_channels: int, num_steps: int, patch_size: int = 1, description: Any = None,
+                 residual: bool = False) -> None:
         super().__init__()
         if int(num_steps) < 1 or int(image_channels) < 1 or int(patch_size) < 1:
             raise ValueError(f"num_steps, image_channels and patch_size must be >= 1, got {num_steps}, "
@@ -228,8 +252,11 @@ class ImageSpaceCodec(nn.Module):
         self.image_channels = int(image_channels)
         self.num_steps = int(num_steps)
         self.patch_size = int(patch_size)
+        self.residual = bool(residual)
         self.config = {"kind": "image_space", "image_channels": self.image_channels, "num_steps": self.num_steps,
                        "patch_size": self.patch_size, "description": description}
+        if self.residual:
+            self.config["residual"] = True
 
     def latent_shape(self, image_shape: Sequence[int]) -> tuple[int, ...]:
         """``(C p^D, *S / p)`` of frames of size ``image_shape``."""
@@ -245,13 +272,13 @@ class ImageSpaceCodec(nn.Module):
 
     def encode(self, source: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
         """``frames`` ``(B, T+1, C, *S)`` of the pair whose template is ``source`` ``(B, C, *S)`` -> patchified
-        ``(B, T+1, C p^D, *S / p)``."""
+        ``(B, T+1, C p^D, *S / p)`` (of ``frames - source`` for a ``residual`` codec)."""
         want = (self.num_steps + 1, self.image_channels, *source.shape[2:])
         if frames.ndim != source.ndim + 1 or tuple(frames.shape[1:]) != want:
             raise ValueError(f"frames must be (B, {', '.join(map(str, want))}), got shape {tuple(frames.shape)}.")
         if any(s % self.patch_size for s in source.shape[2:]):
             raise ValueError(f"image size {tuple(source.shape[2:])} is not divisible by patch_size={self.patch_size}.")
-        return self._fold(frames, pixelunshuffle)
+        return self._fold(frames - source[:, None].to(frames) if self.residual else frames, pixelunshuffle)
 
     def propagate(self, z: torch.Tensor) -> torch.Tensor:
         return z
@@ -288,7 +315,8 @@ class VDMSampler(IGGSampler):
         core = getattr(diffusion, "module", diffusion)
         if not isinstance(core, VideoDiffusionBaseline):
             raise ValueError(f"diffusion must be a VideoDiffusionBaseline, got {type(core).__name__}.")
-        codec = ImageSpaceCodec(core.image_channels, core.num_frames - 1, patch_size=core.patch_size)
+        codec = ImageSpaceCodec(core.image_channels, core.num_frames - 1, patch_size=core.patch_size,
+                                residual=core.residual)
         super().__init__(codec, diffusion, text_encoder=text_encoder, scheduler=scheduler, device=device,
                          progress=progress, eta=eta, clip_latents=clip_latents, clip_margin=clip_margin,
                          parse_instructions=parse_instructions, canonical_instructions=canonical_instructions)
@@ -337,6 +365,8 @@ class VDMSampler(IGGSampler):
             z = self._denoise(cond[idx], context[idx], image_scale, text_scale, num_inference_steps, generator,
                               f"VDM sampling {k + 1}/{chunks}", self.progress)
             frames = self.autoencoder.decode(z)
+            if self.autoencoder.residual:
+                frames = frames + templates[idx][:, None].to(frames)
             if self.keep_template_frame:
                 frames[:, 0] = templates[idx].to(frames)
             parts.append(frames)

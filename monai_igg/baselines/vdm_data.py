@@ -15,7 +15,9 @@ the "numerical EPDiff geodesic" of the pair.
 
 from __future__ import annotations
 
+import math
 import os
+import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -26,13 +28,26 @@ from monai.utils import convert_to_tensor
 
 from monai_igg.baselines.vdm import ImageSpaceCodec
 from monai_igg.engines.latents import LatentDataset, compute_latents
-from monai_igg.geodesic import FluidMetric, integrate, register, shoot, warp
+from monai_igg.geodesic import EnergyDriftWarning, FluidMetric, cfl_num_steps, integrate, register, shoot, warp
 from monai_igg.networks.covariates import CovariateSpec
 
 __all__ = ["geodesic_frames", "GeodesicFramesd", "frame_dataset", "FRAMES"]
 
 #: key of the frame sequence added by :class:`GeodesicFramesd`
 FRAMES = "frames"
+#: largest factor by which a frame sequence's EPDiff path may change its (conserved) energy without a warning
+FRAMES_ENERGY_TOLERANCE = 1.1
+
+
+def _energy_drift(vs: torch.Tensor, metric: FluidMetric) -> float:
+    """Largest factor ``max(E_T / E_0, E_0 / E_T)`` over the batch of paths ``(B, T+1, D, *S)`` (1 for zero)."""
+    e0, e1 = metric.energy(vs[:, 0]), metric.energy(vs[:, -1])
+    keep = e0 > 0
+    if not bool(keep.any()):
+        return 1.0
+    ratio = e1[keep] / e0[keep]
+    worst = torch.maximum(ratio, 1.0 / ratio).max()
+    return float(worst) if bool(torch.isfinite(worst)) else math.inf
 
 
 def geodesic_frames(source: torch.Tensor, v0: torch.Tensor, metric: FluidMetric, num_steps: int,
@@ -47,7 +62,13 @@ def geodesic_frames(source: torch.Tensor, v0: torch.Tensor, metric: FluidMetric,
         method: EPDiff integrator of :func:`shoot`.
 
     Returns:
-        ``(B, T+1, C, *S)``: ``source o phi_{t_k}^-1``; frame 0 is ``source`` exactly.
+        ``(B, T+1, C, *S)``: ``source o phi_{t_k}^-1``; frame 0 is ``source`` exactly. The geodesic is
+        integrated with ``r T`` steps: ``r`` the smallest integer that moves no voxel by more than the CFL
+        limit of :func:`~monai_igg.geodesic.cfl_num_steps` per step.
+
+    Warns:
+        EnergyDriftWarning: the path changed its energy, which EPDiff conserves, by more than a factor
+            :data:`FRAMES_ENERGY_TOLERANCE` (the frames follow the discrete path, not a geodesic).
 
     Raises:
         ValueError: batch or spatial sizes of ``source`` and ``v0`` differ, or the errors of :func:`shoot`.
@@ -57,7 +78,24 @@ def geodesic_frames(source: torch.Tensor, v0: torch.Tensor, metric: FluidMetric,
             f"source (B, C, *S) and v0 (B, D, *S) must share B and S, got shapes {tuple(source.shape)} and "
             f"{tuple(v0.shape)}."
         )
-    _, phi_inv = integrate(shoot(v0.to(source.dtype), metric, num_steps=int(num_steps), method=method))
+    # T steps can be too few for a large v0 (a registered one): shoot with r T steps, r from the CFL rule of
+    # ``register``, and keep every r-th map, so that the frames stay at t_k = k / T
+    v0 = v0.to(source.dtype)
+    t = int(num_steps)
+    r = max(1, math.ceil(cfl_num_steps(v0, min_steps=1) / t))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", EnergyDriftWarning)  # measured below, with a message about the frames
+        vs = shoot(v0, metric, num_steps=t * r, method=method)
+    drift = _energy_drift(vs, metric)
+    if drift > FRAMES_ENERGY_TOLERANCE:
+        # more steps do not help here (measured on registered plant pairs: the drift stayed ~100x at 160 steps):
+        # the momentum of a rough v0 steepens to the grid scale, which the discrete EPDiff does not conserve
+        warnings.warn(f"geodesic_frames: the EPDiff path of a v0 (max |v0| = {float(v0.norm(dim=1).max()):.3g} "
+                      f"voxels) changed its energy, which EPDiff conserves, by a factor {drift:.3g} over {t * r} "
+                      "steps: its frames follow the discrete path, not a geodesic (v0 too rough for the metric).",
+                      EnergyDriftWarning, stacklevel=2)
+    _, phi_inv = integrate(vs, forward=False)
+    phi_inv = phi_inv[:, ::r]
     b, f = phi_inv.shape[:2]
     src = source[:, None].expand(b, f, *source.shape[1:]).reshape(b * f, *source.shape[1:])
     frames = warp(src, phi_inv.reshape(b * f, *phi_inv.shape[2:])).reshape(b, f, *source.shape[1:])
@@ -96,8 +134,8 @@ class GeodesicFramesd(MapTransform):
         if not self.register_missing:
             raise KeyError(f"item of subject {d.get('subject')!r} has no {self.v0_key!r} and register_missing=False.")
         target = convert_to_tensor(d[self.target_key], track_meta=False).to(torch.float32)[None]
-        res = register(source, target, self.metric, num_steps=self.num_steps, method=self.method,
-                       **self.register_kwargs)
+        # register's own step rule (CFL), not IGG's T: a fixed T lets large displacements diverge
+        res = register(source, target, self.metric, method=self.method, **self.register_kwargs)
         return res.v0
 
     def __call__(self, data: Mapping[str, Any]) -> dict[str, Any]:
@@ -120,6 +158,7 @@ def frame_dataset(
     patch_size: int = 1,
     batch_size: int = 8,
     progress: bool = False,
+    residual: bool = False,
 ) -> LatentDataset:
     """The VDM's training set: frame sequences of ``dataset``'s pairs with their texts and covariates.
 
@@ -136,9 +175,11 @@ def frame_dataset(
         description: identifies the data (e.g. the datalist and split) in the cache key.
         patch_size: the VDM's ``patch_size`` (the frames are stored patchified, see :class:`ImageSpaceCodec`).
         batch_size, progress: see :func:`compute_latents`.
+        residual: store ``frame_k - source`` as the latents (the data of a ``residual`` VDM).
 
     Returns:
-        a :class:`LatentDataset` whose ``latents`` are the patchified frames ``(N, T+1, C p^D, *S / p)``,
+        a :class:`LatentDataset` whose ``latents`` are the patchified frames ``(N, T+1, C p^D, *S / p)`` (their
+        change from the source for ``residual``),
         ``templates`` the sources ``(N, C, *S)`` and ``targets`` the frames ``(N, T+1, C, *S)`` (the pair's
         "target" of an image-space model is its sequence).
 
@@ -153,8 +194,8 @@ def frame_dataset(
     channels = int(first["source"].shape[0])
     codec = ImageSpaceCodec(channels, num_steps, patch_size=patch_size, description={
         "metric": {"alpha": metric.alpha, "gamma": metric.gamma, "power": metric.power}, "method": method,
-        "register": dict(register_kwargs or {}), "data": description,
-    })
+        "register": dict(register_kwargs or {}), "data": description, "steps": "cfl multiple of T",
+    }, residual=residual)
     data = _with_registered_v0([dict(it) for it in dataset], metric, num_steps, method, register_kwargs or {})
     xform = GeodesicFramesd(metric, num_steps, method=method, register_missing=False)
     frames = Dataset(data, transform=xform)
@@ -164,14 +205,14 @@ def frame_dataset(
 
 def _with_registered_v0(items: list[dict[str, Any]], metric: FluidMetric, num_steps: int, method: str,
                         register_kwargs: Mapping[str, Any], batch_size: int = 32) -> list[dict[str, Any]]:
-    """Give the items without ``v0`` the LDDMM ``v0`` of source to target, registered in batches (one Adam run
-    per batch is much cheaper than one per pair)."""
+    """Give the items without ``v0`` the LDDMM ``v0`` of source to target, registered in batches (one optimiser
+    run per batch is much cheaper than one per pair)."""
     todo = [i for i, it in enumerate(items) if it.get("v0") is None]
     for start in range(0, len(todo), batch_size):
         idx = todo[start : start + batch_size]
         source, target = (torch.stack([convert_to_tensor(items[i][key], track_meta=False).to(torch.float32)
                                        for i in idx]) for key in ("source", "target"))
-        res = register(source, target, metric, num_steps=num_steps, method=method, **dict(register_kwargs))
+        res = register(source, target, metric, method=method, **dict(register_kwargs))  # its CFL step rule
         for j, i in enumerate(idx):
             items[i]["v0"] = res.v0[j]
     return items

@@ -58,7 +58,7 @@ from monai_igg.engines.stage1_validation import (
     stage1_validation_metrics,
 )
 from monai_igg.losses.stage1 import Stage1Loss
-from monai_igg.networks.autoencoder import NeurEPDiffAutoencoder
+from monai_igg.networks.autoencoder import BAND_METHODS, NeurEPDiffAutoencoder
 
 __all__ = [
     "Stage1Schedule",
@@ -95,13 +95,14 @@ class Stage1Inferer:
     ============== ===========================================================================
     stage          call
     ============== ===========================================================================
-    autoencoder    ``network(source, target, path="numerical")`` (EPDiff shot from ``D(z0)``)
+    autoencoder    ``network(source, target, path="numerical", deform="final")`` (EPDiff shot from ``D(z0)``)
     propagator     ``network(source, target, path="both", deform=False)`` (no image term)
-    joint          ``path="both"`` (``joint_registration="numerical"``) or ``path="latent"``
+    joint          ``path="both"`` (``joint_registration="numerical"``) or ``path="latent"``, ``deform="final"``
     ============== ===========================================================================
 
     Args:
-        shooting_method: EPDiff scheme of the numerical path.
+        shooting_method: EPDiff scheme of the numerical path; ``"flash"`` runs every pass on the band
+            (``band=True``).
         joint_registration: ``"numerical"`` or ``"latent"``, see :class:`Stage1Trainer`.
 
     Raises:
@@ -121,14 +122,17 @@ class Stage1Inferer:
         Returns:
             the network's output dict (velocities ``(B, T+1, D, *S)`` and what the stage needs).
         """
+        # FLASH keeps the whole pass on the decoder's band: full resolution only inside the flow
+        kw = {"shooting_method": self.shooting_method, "band": self.shooting_method in BAND_METHODS}
         if stage == "autoencoder":
-            return network(inputs, target, path="numerical", shooting_method=self.shooting_method)
+            return network(inputs, target, path="numerical", deform="final", **kw)
         if stage == "propagator":
             # no image term: skip the flow integration and warping; the numerical path is the target
-            return network(inputs, target, path="both", deform=False, shooting_method=self.shooting_method)
+            return network(inputs, target, path="both", deform=False, **kw)
         if self.joint_registration == "numerical":
-            return network(inputs, target, path="both", shooting_method=self.shooting_method)
-        return network(inputs, target, path="latent")
+            return network(inputs, target, path="both", deform="final", **kw)
+        # the image term reads phi_1^-1 only: no forward map, one warp
+        return network(inputs, target, path="latent", band=kw["band"], deform="final")
 
 
 class _StagePrepareBatch:

@@ -21,8 +21,10 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--num_samples", type=int, default=None, help="samples per held-out pair")
     t.add_argument("--max_pairs", type=int, default=None, help="use the first N held-out pairs")
     t.add_argument("--max_epochs", type=int, default=None,
-                   help="VDM epochs (default: the bundle's stage-2 epochs, IGG's budget)")
+                   help="stage-2 epochs of IGG and the VDMs (default: the bundle's)")
     t.add_argument("--num_inference_steps", type=int, default=None)
+    t.add_argument("--shipped_igg", action="store_true",
+                   help="use the bundles' shipped stage-2 weights instead of training IGG's stage 2 here (untimed)")
     return p
 
 
@@ -36,7 +38,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         table = run_table1(args.output_dir, full=args.full, seed=args.seed,
                            datasets=[d.strip() for d in args.datasets.split(",") if d.strip()], device=args.device,
                            num_samples=args.num_samples, max_pairs=args.max_pairs, max_epochs=args.max_epochs,
-                           num_inference_steps=args.num_inference_steps)
+                           num_inference_steps=args.num_inference_steps, train_igg=not args.shipped_igg)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -1,25 +1,30 @@
-"""Table 1 of the paper on the embedded cohorts: IGG against an image-space video diffusion model (VDM).
+"""Table 1 of the paper on the embedded cohorts: IGG against image-space video diffusion models (VDM).
 
 ``python -m monai_igg.evaluation table1 --output_dir DIR [--full] [--seed 0] [--datasets brain,plant]``
 
 Per dataset (the bundles' quick configurations: the same simulated cohort, seeds and held-out ``test`` split):
 
-1. **IGG** is loaded from the bundle's shipped weights through its ``inference.json`` + ``quick.json`` with MONAI's
-   ``ConfigParser`` (``models/model_autoencoder.pt``, ``models/model.pt``).
-2. **VDM** (:class:`~monai_igg.baselines.VideoDiffusionBaseline`) is trained with IGG's stage-2 trainer on the
-   training pairs' sequences (the template deformed along each pair's EPDiff geodesic at IGG's T), with the UNet,
-   scheduler, epochs and batch size of the bundle's stage 2 (``diffusion_config``, ``diffusion_training``); its
-   weights are written to ``DIR/models`` and reused by a later run. The CPU default folds ``p``-pixel patches into
-   channels (``patch_size``: 8 for the 64² brain, 4 for the 32² plant) so that the UNet runs on IGG's latent grid
-   (8²) at IGG's budget; ``--full`` (a GPU) trains the pixel-level model (``patch_size=1``).
-3. Both sample ``num_samples`` sequences per held-out template with its real instruction and covariates (same seed).
+1. **IGG**: the bundle's shipped autoencoder (``models/model_autoencoder.pt``); its stage 2 is trained here by the
+   bundle's own stage-2 trainer (``train.json`` + ``quick.json``, ``diffusion#trainer``) and timed, in the same
+   process as the VDMs (``--shipped_igg``: the shipped ``models/model.pt`` instead, untimed).
+2. **VDM** and **VDM-residual** (:class:`~monai_igg.baselines.VideoDiffusionBaseline`, ``residual`` False / True)
+   are trained with IGG's stage-2 trainer on the training pairs' sequences (the template deformed along each
+   pair's EPDiff geodesic at IGG's T), with the UNet, scheduler, epochs and batch size of the bundle's stage 2
+   (``diffusion_config``, ``diffusion_training``): the same budget. The residual one models ``frame - template``,
+   the stronger pixel baseline at a small budget. Weights go to ``DIR/models`` and are reused by a later run.
+   The CPU default folds ``p``-pixel patches into channels (``patch_size``: 8 for the 64² brain, 4 for the 32²
+   plant) so that the UNet runs on IGG's latent grid (8²); ``--full`` (a GPU) trains pixel-level models.
+3. Every model samples ``num_samples`` sequences per held-out template with its real instruction and covariates.
 4. Metrics (:mod:`monai_igg.metrics`), against the true sequences (the template deformed along the pair's true
    geodesic; its last frame is the follow-up): the Fréchet sequence distance on Inception features (not FVD, see
    :func:`~monai_igg.metrics.sequence_frechet_distance`), FID pooled over frames, KID, IS (NaN without a classifier
-   head on the shipped InceptionV3), SSIM per frame (mean over frames 1..T; frame 0 is the template for both
-   models) beside the template-only baseline, the topology-error rate of thresholded masks (frames 1..T against the
-   template), IGG's folded-voxel fraction, the dose-response Spearman rho and the coverage of the ``mean ± 2 std``
-   band.
+   head on the shipped InceptionV3), SSIM per frame (mean over frames 1..T; frame 0 is the template for every
+   model) beside the template-only baseline, the topology-error rate (frames 1..T against the template; the
+   persistent Betti numbers of intensity level sets, :func:`~monai_igg.metrics.persistent_betti_numbers`), IGG's
+   folded-voxel fraction, the dose-response Spearman rho of an image-based measure (:func:`csf_amount` for the
+   ventricles, foreground area for the plant) and the coverage of the ``mean ± 2 std`` band.
+5. Self-checks on the same data: FID and KID of a set against itself, the true sequences' topology-error rate
+   (0 when the masks are right) and the dose measure on the true follow-ups against the true change.
 
 Outputs in ``DIR``: ``table1.json``, ``table1.md``, ``fig3_<dataset>.png`` (template, true target, IGG frames with
 DetJac, VDM frames) and ``band_reliability_<dataset>.png``. Generated frames are clipped to the data range
@@ -58,17 +63,25 @@ from monai_igg.metrics import (
 )
 from monai_igg.networks.covariates import covariate_keys
 
-__all__ = ["TABLE1_DATASETS", "TABLE1_COLUMNS", "table1_settings", "run_table1", "write_table1"]
+__all__ = ["TABLE1_DATASETS", "TABLE1_COLUMNS", "VDM_VARIANTS", "table1_settings", "run_table1", "write_table1",
+           "csf_amount"]
 
 logger = logging.getLogger(__name__)
 
-#: dataset name -> bundle folder, task, image-intensity threshold of its topology masks, dose covariate
+#: dataset name -> bundle folder, task, intensity threshold and tolerance of its topology masks, dose covariate.
+#: The brain threshold lies between ventricular CSF (~0.34) and the tissue around it (~0.68), so the masks'
+#: holes are the ventricles; the tolerance keeps only features that persist over threshold +- tolerance, without
+#: which the true sequences themselves changed topology in 56 % of frames at 0.3 (0 % with it).
 TABLE1_DATASETS: dict[str, dict[str, Any]] = {
-    "brain": {"bundle": "igg_brain_mri", "task": "brain", "mask_threshold": 0.3, "dose": "interval_years",
-              "dose_values": (0.5, 1.0, 2.0, 3.0, 4.0), "patch_size": 8},
-    "plant": {"bundle": "igg_plant", "task": "plant", "mask_threshold": 0.5, "dose": "interval_hours",
-              "dose_values": (8.0, 24.0, 48.0, 64.0), "patch_size": 4},
+    "brain": {"bundle": "igg_brain_mri", "task": "brain", "mask_threshold": 0.5, "mask_tolerance": 0.1,
+              "foreground_threshold": 0.3,
+              "dose": "interval_years", "dose_values": (0.5, 1.0, 2.0, 3.0, 4.0), "patch_size": 8},
+    "plant": {"bundle": "igg_plant", "task": "plant", "mask_threshold": 0.5, "mask_tolerance": 0.1,
+              "foreground_threshold": 0.5,
+              "dose": "interval_hours", "dose_values": (8.0, 24.0, 48.0, 64.0), "patch_size": 4},
 }
+#: the image-space baselines of the table: row name -> ``residual`` of :class:`VideoDiffusionBaseline`
+VDM_VARIANTS: dict[str, bool] = {"VDM": False, "VDM-residual": True}
 #: (key, header) of the columns of ``table1.md``
 TABLE1_COLUMNS: tuple[tuple[str, str], ...] = (
     ("sequence_frechet", "seq. Fréchet ↓"), ("fid", "FID ↓"), ("kid", "KID ↓"), ("ssim", "SSIM ↑"),
@@ -112,22 +125,58 @@ def _load_igg(parser: Any, device: torch.device) -> tuple[Any, Any, Any]:
     return autoencoder.eval(), network.eval(), parser.get_parsed_content("text_encoder")
 
 
+def _train_igg_stage2(name: str, bundle_dir: Path, datalist: Path, out: Path, device: torch.device, seed: int,
+                      max_epochs: int | None) -> tuple[Path, dict]:
+    """IGG's stage 2 as the bundle trains it (``train.json`` + ``quick.json``, its ``diffusion#trainer``) on the
+    shipped autoencoder's latents, timed; validation off, as for the VDM. Reuses an earlier run's export."""
+    from monai.bundle import ConfigParser
+
+    parser = ConfigParser()
+    parser.read_config([str(bundle_dir / "configs" / "train.json"), str(bundle_dir / "configs" / "quick.json")])
+    parser["bundle_root"] = str(bundle_dir)
+    parser["output_dir"] = str(out / "bundle_outputs" / name / "igg_stage2")
+    parser["autoencoder_file"] = str(bundle_dir / "models" / "model_autoencoder.pt")
+    parser["datalist"] = str(datalist)
+    parser["device"] = f"$torch.device('{device}')"
+    parser["progress"] = False
+    parser["resume"] = False
+    parser["diffusion#val_dataloader"] = None  # the VDM trains without validation: the same budget
+    if max_epochs is not None:
+        parser["diffusion_training#max_epochs"] = int(max_epochs)
+    epochs = int(parser["diffusion_training#max_epochs"])
+    model_file = out / "models" / f"igg_{name}_stage2_e{epochs}_s{seed}.pt"
+    info = {"epochs": epochs, "batch_size": int(parser["diffusion_training#batch_size"]), "model_file": str(model_file)}
+    if model_file.is_file():
+        return model_file, {**info, "wall_time_s": None, "loaded": True}
+    set_determinism(seed=seed)
+    trainer = parser.get_parsed_content("diffusion#trainer")
+    start = time.perf_counter()
+    trainer.run()
+    info.update(wall_time_s=time.perf_counter() - start, loaded=False,
+                final_loss=float(trainer.state.output[0]["loss"]))
+    model_file.parent.mkdir(parents=True, exist_ok=True)
+    export_diffusion(trainer, model_file)
+    return model_file, info
+
+
 def _train_vdm(name: str, parser: Any, igg: Any, train_items: Sequence[Mapping], metric: Mapping[str, float],
                text_encoder: Any, settings: Mapping[str, Any], out: Path, device: torch.device, seed: int,
-               max_epochs: int | None, register_kwargs: Mapping[str, Any]) -> tuple[VideoDiffusionBaseline, dict]:
+               max_epochs: int | None, register_kwargs: Mapping[str, Any],
+               residual: bool = False) -> tuple[VideoDiffusionBaseline, dict]:
     cfg = parser.get_parsed_content("diffusion_config")
     quick = json.loads((Path(parser["bundle_root"]) / "configs" / "quick.json").read_text())
     training = quick["diffusion_training"]
     patch = settings["patch_size"] or TABLE1_DATASETS[name]["patch_size"]
     epochs = int(max_epochs if max_epochs is not None else training["max_epochs"])
     num_steps = int(parser.get_parsed_content("num_steps"))
-    model_file = out / "models" / f"vdm_{name}_p{patch}_e{epochs}_s{seed}.pt"
+    kind = "r" if residual else ""
+    model_file = out / "models" / f"vdm{kind}_{name}_p{patch}_e{epochs}_s{seed}.pt"
     specs = list(igg.covariate_embedding.specs) if igg.covariate_embedding is not None else None
     frames = frame_dataset(train_items, metric, num_steps, text_encoder=text_encoder, covariates=specs,
-                           register_kwargs=register_kwargs, patch_size=patch,
-                           cache_file=out / "cache" / f"frames_{name}_training_p{patch}.pt",
+                           register_kwargs=register_kwargs, patch_size=patch, residual=residual,
+                           cache_file=out / "cache" / f"frames{kind}_{name}_training_p{patch}.pt",
                            description={"dataset": name, "split": "training", "n": len(train_items)})
-    info = {"patch_size": patch, "epochs": epochs, "batch_size": int(training["batch_size"]),
+    info = {"patch_size": patch, "epochs": epochs, "batch_size": int(training["batch_size"]), "residual": residual,
             "igg_stage2_epochs": int(training["max_epochs"]),
             "training_pairs": len(frames), "model_file": str(model_file)}
     if model_file.is_file():
@@ -142,6 +191,7 @@ def _train_vdm(name: str, parser: Any, igg: Any, train_items: Sequence[Mapping],
                                "num_res_blocks", "num_head_channels", "norm_num_groups", "template_drop_prob",
                                "text_drop_prob", "num_train_timesteps", "schedule", "prediction_type",
                                "context_to_timestep", "covariate_drop_prob")},
+        residual=residual,
     )
     trainer = build_stage2_trainer(vdm, frames, device=device, max_epochs=epochs,
                                    batch_size=int(training["batch_size"]), lr=float(training["lr"]),
@@ -160,33 +210,67 @@ def _train_vdm(name: str, parser: Any, igg: Any, train_items: Sequence[Mapping],
 
 def _masks(frames: torch.Tensor, task: str, threshold: float) -> torch.Tensor:
     """Binary masks ``(..., *S)`` of frames ``(..., C, *S)``: brain tissue / plant foreground above ``threshold``."""
-    return (frames.amax(-3) if task == "plant" else frames[..., 0, :, :]) > threshold
+    return _intensity(frames, task) > threshold
 
 
-def _topology(samples: torch.Tensor, templates: torch.Tensor, task: str, threshold: float) -> float:
+def _intensity(frames: torch.Tensor, task: str) -> torch.Tensor:
+    """The grey image ``(..., *S)`` of frames ``(..., C, *S)`` whose level sets are scored (plant: max over labels)."""
+    return frames.amax(-3) if task == "plant" else frames[..., 0, :, :]
+
+
+def _topology(samples: torch.Tensor, templates: torch.Tensor, task: str, threshold: float, tolerance: float) -> float:
     """Mean topology-error rate over samples ``(N, K, T+1, C, *S)`` (frames 1..T) against their templates."""
     rates = []
     for i in range(samples.shape[0]):
-        ref = _masks(templates[i], task, threshold)
+        ref = _intensity(templates[i], task).cpu()
         for k in range(samples.shape[1]):
-            rates.append(topology_error_rate(_masks(samples[i, k, 1:], task, threshold), ref))
+            rates.append(topology_error_rate(_intensity(samples[i, k, 1:], task).cpu(), ref, threshold=threshold,
+                                             tolerance=tolerance))
     return float(np.mean(rates))
+
+
+def csf_amount(frames: torch.Tensor, template: torch.Tensor, ventricles: torch.Tensor,
+               dilation: int = 3) -> torch.Tensor:
+    """Image-based ventricle size: the partial-volume CSF fraction summed around the template's ventricles.
+
+    Each voxel counts ``clip((mu_tissue - I) / (mu_tissue - mu_csf), 0, 1)``, with ``mu_csf`` the template's mean
+    intensity in its ventricle map and ``mu_tissue`` that of a 2-voxel ring around it, over the ventricle map
+    dilated by ``dilation`` voxels (room for expansion). A VDM has no deformation whose Jacobian could be read, so
+    the dose response of every model is read from images this way. On the true follow-ups of the 2D brain cohort
+    its ratio to the template's tracks the true ventricular volume ratio with Spearman 0.995 (36 pairs); a hard
+    threshold at 0.3 did not (ventricles average 0.34 at 64^2 and the count fell as they grew).
+
+    Args:
+        frames: ``(..., 1, *S)`` images.
+        template: ``(1, *S)`` the template.
+        ventricles: ``(*S)`` its ventricle map (``> 0.5`` inside).
+        dilation: voxels of the region beyond the map.
+
+    Returns:
+        ``(...)`` CSF amounts (voxels).
+    """
+    import torch.nn.functional as F
+
+    dims = ventricles.ndim
+    pool = F.max_pool2d if dims == 2 else F.max_pool3d
+    inside = ventricles > 0.5
+    grow = lambda m, r: pool(m[None, None].float(), 2 * r + 1, stride=1, padding=r)[0, 0] > 0.5  # noqa: E731
+    ring = grow(inside, 2) & ~inside
+    img = template[0]
+    mu_csf, mu_tissue = img[inside].mean(), img[ring].mean()
+    roi = grow(inside, dilation)
+    grey = frames.select(frames.ndim - dims - 1, 0)
+    fraction = ((mu_tissue - grey) / (mu_tissue - mu_csf).clamp_min(1e-6)).clamp(0, 1)
+    return (fraction * roi).flatten(-dims).sum(-1)
 
 
 def _region_ratio(frames: torch.Tensor, template: torch.Tensor, region: torch.Tensor | None, task: str,
                   threshold: float) -> torch.Tensor:
-    """Image-based area change of the dose region from the template to the last frame, ``(K,)``.
-
-    Plant: foreground pixels. Brain: dark (CSF) pixels inside the template's ventricle map dilated by 2 pixels (a
-    VDM has no deformation whose Jacobian could be read).
-    """
+    """Image-based size change of the dose region from the template to the last frame, ``(K,)``: plant foreground
+    pixels; brain :func:`csf_amount`."""
     if task == "plant":
         return _masks(frames[:, -1], task, threshold).flatten(1).sum(1) / _masks(template, task, threshold).sum()
-    import torch.nn.functional as F
-
-    roi = F.max_pool2d(region[None, None].float(), 5, stride=1, padding=2)[0, 0] > 0.5
-    dark = lambda x: ((x[..., 0, :, :] < threshold) & roi).flatten(-2).sum(-1).float()  # noqa: E731
-    return dark(frames[:, -1]) / dark(template[None]).clamp_min(1.0)
+    return csf_amount(frames[:, -1], template, region) / csf_amount(template[None], template, region).clamp_min(1e-6)
 
 
 def _dose_rho(sample_fn: Any, items: Sequence[Mapping], task: str, dose_key: str, dose_values: Sequence[float],
@@ -215,18 +299,34 @@ def _dose_rho(sample_fn: Any, items: Sequence[Mapping], task: str, dose_key: str
     return spearman(doses, responses) if len(set(doses)) > 1 else float("nan")
 
 
+def _dose_measure_check(truth: torch.Tensor, src: torch.Tensor, items: Sequence[Mapping], task: str,
+                        threshold: float) -> float:
+    """Spearman rho of the image-based dose measure of the true follow-ups against the true change (brain: the
+    ventricular volume ratio stored with the pair; plant: its foreground ratio, so 1 by construction: NaN)."""
+    if task != "brain":
+        return float("nan")
+    measured, true = [], []
+    for i, it in enumerate(items):
+        if it.get("source_ventricles") is None or not it.get("ventricle_volume_source"):
+            continue
+        region = _plain(it["source_ventricles"])[0].to(src.device)
+        measured.append(float(_region_ratio(truth[i, None], src[i], region, task, threshold)[0]))
+        true.append(float(it["ventricle_volume_target"]) / float(it["ventricle_volume_source"]))
+    return spearman(true, measured) if len(set(true)) > 1 else float("nan")
+
+
 def _figure(path: Path, name: str, truth: torch.Tensor, igg: torch.Tensor, detjac: torch.Tensor,
-            vdm: torch.Tensor) -> None:
+            vdms: Mapping[str, torch.Tensor]) -> None:
     """Fig. 3 style, one pair: rows true sequence (frame 0 the template, the last the follow-up) | IGG frames |
-    IGG DetJac | VDM frames; sequences ``(T+1, C, *S)``, DetJac ``(T+1, 1, *S)``."""
+    IGG DetJac | one row per VDM; sequences ``(T+1, C, *S)``, DetJac ``(T+1, 1, *S)``."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     t = truth.shape[0]
-    fig = Figure(figsize=(1.6 * t, 1.7 * 4 + 0.4), dpi=110)
+    rows = [("true", truth), ("IGG", igg), ("IGG DetJac", detjac), *vdms.items()]
+    fig = Figure(figsize=(1.6 * t, 1.7 * len(rows) + 0.4), dpi=110)
     FigureCanvasAgg(fig)
     show = lambda x: x.permute(1, 2, 0).clamp(0, 1).numpy() if x.shape[0] == 3 else x[0].clamp(0, 1).numpy()  # noqa: E731
-    rows = [("true", truth), ("IGG", igg), ("IGG DetJac", detjac), ("VDM", vdm)]
     for r, (label, seq) in enumerate(rows):
         for k in range(t):
             ax = fig.add_subplot(len(rows), t, r * t + k + 1)
@@ -277,6 +377,7 @@ def run_table1(
     vdm_config_overrides: Mapping[str, Any] | None = None,
     dose_templates: int | None = None,
     register_kwargs: Mapping[str, Any] | None = None,
+    train_igg: bool = True,
 ) -> dict[str, Any]:
     """Train / load both models per dataset, sample, score, and write ``table1.json`` / ``table1.md`` and figures.
 
@@ -288,12 +389,14 @@ def run_table1(
         bundles_dir: the folder of the bundles (default: the repository's ``bundles``).
         device: torch device (default CUDA if available).
         num_samples, max_pairs, num_inference_steps, dose_templates: override the settings (tests use small ones).
-        max_epochs: override the VDM's epochs (default: the bundle's stage-2 epochs, IGG's budget).
+        max_epochs: override the stage-2 epochs of IGG and the VDMs (default: the bundle's).
         extractor: the feature extractor (default :class:`InceptionFeatureExtractor`).
         simulation_overrides: per dataset, entries replacing the bundle's ``simulation`` (tests: tiny cohorts).
         vdm_config_overrides: entries replacing the bundle's ``diffusion_config`` for the VDM.
         register_kwargs: LDDMM settings (:func:`monai_igg.geodesic.register`) of the pairs that store no ``v0``
             (the plant cohort); default ``sigma=0.05, max_iter=100``.
+        train_igg: train IGG's stage 2 here, on the shipped autoencoder, with the bundle's own stage-2 trainer
+            and budget, timed in the same process as the VDMs (default); False: use the shipped stage-2 weights.
 
     Returns:
         the table dict (also in ``table1.json``).
@@ -318,7 +421,7 @@ def run_table1(
                              "datasets": {}}
     for name in datasets:
         spec = TABLE1_DATASETS[name]
-        task, thr = spec["task"], spec["mask_threshold"]
+        task, thr, tol = spec["task"], spec["mask_threshold"], spec["mask_tolerance"]
         bundle_dir = bundles / spec["bundle"]
         parser = _bundle_parser(bundle_dir, out / "bundle_outputs" / name)
         if vdm_config_overrides:
@@ -336,15 +439,22 @@ def run_table1(
         test_items = [test[i] for i in range(len(test) if settings["max_pairs"] is None
                                                else min(len(test), settings["max_pairs"]))]
         train_items = [train[i] for i in range(len(train))]
+        igg_file, igg_info = None, {"wall_time_s": None, "loaded": True, "shipped": True}
+        if train_igg:
+            igg_file, igg_info = _train_igg_stage2(name, bundle_dir, datalist, out, device, seed, max_epochs)
+            parser["diffusion_file"] = str(igg_file)
+            logger.info("%s: IGG stage 2 ready (%s)", name, igg_info)
         autoencoder, igg, text_encoder = _load_igg(parser, device)
-        logger.info("%s: IGG loaded from %s; %d training / %d held-out pairs", name, bundle_dir, len(train_items),
-                    len(test_items))
+        logger.info("%s: IGG loaded (autoencoder of %s); %d training / %d held-out pairs", name, bundle_dir,
+                    len(train_items), len(test_items))
         doc = json.loads(datalist.read_text())
         metric = (doc.get("params") or {}).get("metric") or parser.get_parsed_content("metric")
         reg = dict(register_kwargs) if register_kwargs is not None else {"sigma": 0.05, "max_iter": 100}
-        vdm, vdm_info = _train_vdm(name, parser, igg, train_items, metric, text_encoder, settings, out, device,
-                                   seed, max_epochs, reg)
-        logger.info("%s: VDM ready (%s)", name, vdm_info)
+        vdms = {}
+        for row_name, residual in VDM_VARIANTS.items():
+            vdms[row_name] = _train_vdm(name, parser, igg, train_items, metric, text_encoder, settings, out, device,
+                                        seed, max_epochs, reg, residual=residual)
+            logger.info("%s: %s ready (%s)", name, row_name, vdms[row_name][1])
         num_steps = int(parser.get_parsed_content("num_steps"))
         truth_ds = frame_dataset(test_items, metric, num_steps, covariates=None, register_kwargs=reg,
                                  cache_file=out / "cache" / f"frames_{name}_test.pt",
@@ -357,50 +467,58 @@ def run_table1(
         covs = [{k: i[k] for k in keys if i.get(k) is not None} for i in test_items] if use_cov else None
         k_s, steps = int(settings["num_samples"]), int(settings["num_inference_steps"])
         gen = torch.Generator(device=device).manual_seed(seed)
-        igg_sampler = IGGSampler(autoencoder, igg, text_encoder, device=device, progress=False)
-        res = igg_sampler.sample(src, texts, covs, num_samples=k_s, num_inference_steps=steps, generator=gen)
+        samplers: dict[str, Any] = {"IGG": IGGSampler(autoencoder, igg, text_encoder, device=device, progress=False)}
+        res = samplers["IGG"].sample(src, texts, covs, num_samples=k_s, num_inference_steps=steps, generator=gen)
         n = src.shape[0]
-        igg_frames = res.images.reshape(n, k_s, *res.images.shape[1:]).clamp(0, 1)
-        gen = torch.Generator(device=device).manual_seed(seed)
-        vdm_sampler = VDMSampler(vdm, text_encoder, device=device)
-        vdm_frames = vdm_sampler.sample(src, texts, covs, num_samples=k_s, num_inference_steps=steps,
-                                        generator=gen).clamp(0, 1)
+        generated = {"IGG": res.images.reshape(n, k_s, *res.images.shape[1:]).clamp(0, 1)}
+        for row_name, (vdm, _) in vdms.items():
+            gen = torch.Generator(device=device).manual_seed(seed)
+            samplers[row_name] = VDMSampler(vdm, text_encoder, device=device)
+            generated[row_name] = samplers[row_name].sample(src, texts, covs, num_samples=k_s,
+                                                            num_inference_steps=steps, generator=gen).clamp(0, 1)
         logger.info("%s: sampled %d x %d sequences of each model; scoring", name, n, k_s)
         real_feats = sequence_features(truth, extractor)
-        mask = _masks(src, task, thr)[:, None]
+        mask = _masks(src, task, spec["foreground_threshold"])[:, None]
         win = min(7, *src.shape[2:])
         rows: dict[str, Any] = {}
-        for model, frames in (("IGG", igg_frames), ("VDM", vdm_frames)):
+        for model, frames in generated.items():
             flat = frames.flatten(0, 1)
             g = generation_metrics(truth, flat, extractor, real_features=real_feats, seed=seed)
             s = ssim_per_frame(flat, truth.repeat_interleave(k_s, 0), src.repeat_interleave(k_s, 0), win_size=win)
-            topo = _topology(frames, src, task, thr)
+            topo = _topology(frames, src, task, thr, tol)
             folding = float(res.folding_fraction.mean()) if model == "IGG" else None
-            sampler = igg_sampler if model == "IGG" else vdm_sampler
 
-            def sample_fn(t, tx, cv, k, sampler=sampler, use_cov=use_cov, steps=steps):
+            def sample_fn(t, tx, cv, k, sampler=samplers[model], use_cov=use_cov, steps=steps):
                 r = sampler.sample(t, tx, cv if use_cov else None, num_samples=k, num_inference_steps=steps,
                                    generator=torch.Generator(device=device).manual_seed(seed + 1))
                 return r.images.reshape(t.shape[0], k, *r.images.shape[1:]) if isinstance(r, IGGSample) else r
 
             rho = _dose_rho(sample_fn, test_items, task, spec["dose"], spec["dose_values"],
-                            int(settings["dose_templates"]), int(settings["dose_samples"]), thr)
+                            int(settings["dose_templates"]), int(settings["dose_samples"]),
+                            spec["foreground_threshold"])
             cover = band_coverage(frames, truth, mask=mask) if k_s >= 2 else {"ks": [2.0], "coverage": [float("nan")]}
-            rows[model] = _row(g, s, topo, folding, rho, cover, vdm_info.get("wall_time_s") if model == "VDM" else None)
-        rows["IGG"]["train_wall_time_s"] = None  # loaded from the bundle's shipped weights
-        # identities of the metrics on this data: a set against itself (FID ~ 0, KID ~ 0 up to its unbiasedness)
-        few = igg_frames[: min(n, 8), 0]
+            wall = igg_info["wall_time_s"] if model == "IGG" else vdms[model][1].get("wall_time_s")
+            rows[model] = _row(g, s, topo, folding, rho, cover, wall)
+        # identities of the metrics on this data: a set against itself (FID ~ 0, KID ~ 0 up to its unbiasedness);
+        # the true sequences keep the template's topology (the masks' tolerance is right) and the image-based dose
+        # measure follows the true change
+        few = generated["IGG"][: min(n, 8), 0]
         igg_feats = sequence_features(few, extractor)["pool"].flatten(0, 1)
         real_pool = real_feats["pool"].flatten(0, 1)
         checks = {"fid_real_vs_real": float(fid(real_pool, real_pool)),
                   "fid_igg_vs_igg": float(fid(igg_feats, igg_feats)),
                   "kid_real_vs_real": float(kid(real_pool, real_pool, num_subsets=10,
-                                                subset_size=min(100, real_pool.shape[0]))[0])}
+                                                subset_size=min(100, real_pool.shape[0]))[0]),
+                  "topology_error_rate_truth": _topology(truth[:, None], src, task, thr, tol),
+                  "dose_measure_vs_truth_rho": _dose_measure_check(truth, src, test_items, task,
+                                                                   spec["foreground_threshold"])}
         table["datasets"][name] = {"pairs": n, "samples_per_pair": k_s, "image_shape": list(src.shape[2:]),
-                                   "num_frames": int(truth.shape[1]), "vdm": vdm_info, "models": rows,
-                                   "template_ssim": rows["IGG"]["template_ssim"], "self_checks": checks}
-        _figure(out / f"fig3_{name}.png", name, truth[0].cpu(), igg_frames[0, 0].cpu(), res.detjac[0].cpu(),
-                vdm_frames[0, 0].cpu())
+                                   "num_frames": int(truth.shape[1]), "igg": igg_info,
+                                   "vdm": {m: info for m, (_, info) in vdms.items()}, "models": rows,
+                                   "template_ssim": rows["IGG"]["template_ssim"], "self_checks": checks,
+                                   "topology_masks": {"threshold": thr, "tolerance": tol}}
+        _figure(out / f"fig3_{name}.png", name, truth[0].cpu(), generated["IGG"][0, 0].cpu(), res.detjac[0].cpu(),
+                {m: generated[m][0, 0].cpu() for m in vdms})
         if k_s >= 2:
             plot_band_reliability({m: rows[m]["band_coverage"] for m in rows}, out / f"band_reliability_{name}.png",
                                   title=f"{name}: coverage of mean ± kσ")
@@ -426,7 +544,7 @@ def write_table1(table: Mapping[str, Any], output_dir: PathLike) -> tuple[Path, 
     out = Path(output_dir)
     json_path = out / "table1.json"
     json_path.write_text(json.dumps(table, indent=2, default=float))
-    lines = ["| dataset | model | " + " | ".join(h for _, h in TABLE1_COLUMNS) + " | VDM train wall time (s) |",
+    lines = ["| dataset | model | " + " | ".join(h for _, h in TABLE1_COLUMNS) + " | stage-2 train wall time (s) |",
              "|" + "---|" * (len(TABLE1_COLUMNS) + 3)]
     for name, d in table["datasets"].items():
         for model, r in d["models"].items():
@@ -437,11 +555,19 @@ def write_table1(table: Mapping[str, Any], output_dir: PathLike) -> tuple[Path, 
             lines.append(f"| {name} | {model} | " + " | ".join(cells) + f" | {_fmt(r.get('train_wall_time_s'))} |")
     lines.append("")
     for name, d in table["datasets"].items():
-        lines.append(f"{name}: {d['pairs']} held-out pairs x {d['samples_per_pair']} samples, frames "
-                     f"{d['num_frames']} of {d['image_shape']}; template-only SSIM {d['template_ssim']:.4g}; VDM "
-                     f"patch size {d['vdm']['patch_size']}, {d['vdm']['epochs']} epochs, batch "
-                     f"{d['vdm']['batch_size']} (IGG's stage 2: {d['vdm']['igg_stage2_epochs']} epochs, the same "
-                     f"batch; its training time is not measured here: IGG is loaded from the bundle's weights).")
+        igg, vdm = d["igg"], next(iter(d["vdm"].values()))
+        trained = ("trained here" if not igg.get("loaded") else
+                   "the bundle's shipped weights (not timed)" if igg.get("shipped") else "loaded from an earlier run")
+        checks = d["self_checks"]
+        lines.append(
+            f"{name}: {d['pairs']} held-out pairs x {d['samples_per_pair']} samples, frames {d['num_frames']} of "
+            f"{d['image_shape']}; template-only SSIM {d['template_ssim']:.4g}. IGG's stage 2: {trained}, on the "
+            f"shipped autoencoder. VDMs ({', '.join(d['vdm'])}): patch size {vdm['patch_size']}, {vdm['epochs']} "
+            f"epochs, batch {vdm['batch_size']} (IGG's stage 2: {vdm['igg_stage2_epochs']} epochs, the same batch). "
+            f"Topology masks: intensity >= {d['topology_masks']['threshold']} with features persisting over "
+            f"+-{d['topology_masks']['tolerance']}; the true sequences' topology-error rate is "
+            f"{_fmt(checks['topology_error_rate_truth'])}; the image-based dose measure on the true follow-ups "
+            f"against the true change: Spearman {_fmt(checks['dose_measure_vs_truth_rho'])}.")
     md_path = out / "table1.md"
     md_path.write_text("\n".join(lines) + "\n")
     return json_path, md_path

@@ -8,7 +8,7 @@ One boundary model throughout: the periodic torus with unit voxel spacing.
 from ._checks import EnergyDriftWarning, NonFiniteError
 from .differential import divergence, jacobian_determinant, jacobian_matrix, spatial_gradient
 from .epdiff import BAND_SHOOTING_METHODS, ENERGY_DRIFT_LIMIT, SHOOTING_METHODS, coadjoint, epdiff_rhs, shoot
-from .flash import band_energy, from_band, shoot_band, to_band
+from .flash import band_energy, band_symbol, from_band, pad_band, shoot_band, to_band
 from .flow import integrate
 from .interpolation import compose, sample_periodic, warp
 from .lddmm import OPTIMIZERS, RegistrationResult, register, registration_energy
@@ -30,6 +30,8 @@ __all__ = [
     "from_band",
     "shoot_band",
     "band_energy",
+    "band_symbol",
+    "pad_band",
     "integrate",
     "warp",
     "compose",

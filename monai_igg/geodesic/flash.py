@@ -34,6 +34,8 @@ __all__ = [
     "from_band",
     "band_energy",
     "band_modes",
+    "band_symbol",
+    "pad_band",
     "shoot_band",
     "BAND_DERIVATIVES",
     "BAND_INTEGRATORS",
@@ -246,6 +248,46 @@ def band_energy(vh: torch.Tensor, metric: FluidMetric, spatial_shape: Sequence[i
     size = tuple(int(n) for n in spatial_shape)
     w = _energy_weight(metric, tuple(vh.shape[2:]), size, vh.device, vh.real.dtype)
     return ((vh.real.square() + vh.imag.square()) * w).flatten(1).sum(1)
+
+
+def band_symbol(
+    metric: FluidMetric, modes: Sequence[int], spatial_shape: Sequence[int], exponent: float = 1.0, device=None,
+    dtype=None,
+) -> torch.Tensor:
+    """Real symbol of ``L^exponent`` on the band ``modes`` of the grid ``spatial_shape``, ``(*modes)``.
+
+    The band restriction of :func:`~monai_igg.geodesic.spectral.metric_symbol` (the finite-difference symbol of
+    :class:`FluidMetric` at each kept frequency), so ``from_band(c * band_symbol(metric, M, S, e), S)`` equals
+    ``metric.apply(from_band(c, S), e)``. The unpaired entries of even axes are zero.
+
+    Raises:
+        ValueError: ``modes`` invalid for ``spatial_shape``.
+    """
+    size = tuple(int(n) for n in spatial_shape)
+    modes = band_modes(tuple(modes), size)
+    dtype = dtype or torch.get_default_dtype()
+    sym = _BandOperators.get(metric, modes, size, "spectral", torch.device(device or "cpu"), torch.float64).lsym
+    sym = sym.pow(float(exponent)).clone()
+    _zero_unpaired(sym, modes)
+    return sym.to(device=device, dtype=dtype)
+
+
+def pad_band(vh: torch.Tensor, modes: Sequence[int]) -> torch.Tensor:
+    """Zero-pad a centred band ``(..., *m)`` to ``(..., *modes)`` with ``modes >= m``: the same field.
+
+    Raises:
+        ValueError: ``modes`` of another length than the band's axes, or smaller than them.
+    """
+    modes = tuple(int(n) for n in modes)
+    small = tuple(int(n) for n in vh.shape[vh.ndim - len(modes):])
+    if len(modes) == 0 or len(modes) > vh.ndim - 1 or any(a > b for a, b in zip(small, modes)):
+        raise ValueError(f"`modes` {modes} must be >= the band's modes {small}, one per axis.")
+    if small == modes:
+        return vh
+    out = vh.new_zeros((*vh.shape[: vh.ndim - len(modes)], *modes))
+    # entry j of an axis with m modes holds k = j - m // 2, so it lands at j - m // 2 + M // 2
+    out[(..., *[slice(b // 2 - a // 2, b // 2 - a // 2 + a) for a, b in zip(small, modes)])] = vh
+    return out
 
 
 class _BandOperators:

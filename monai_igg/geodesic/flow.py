@@ -22,7 +22,9 @@ from .interpolation import _identity_grid, sample_periodic
 __all__ = ["integrate"]
 
 
-def integrate(velocities: torch.Tensor, spatial_size: Sequence[int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def integrate(
+    velocities: torch.Tensor, spatial_size: Sequence[int] | None = None, forward: bool = True
+) -> tuple[torch.Tensor | None, torch.Tensor]:
     """Integrate velocities ``v_{t_k}`` into the displacements of ``phi_{t_k}`` and ``phi_{t_k}^-1``.
 
     Forward trajectories use Heun's rule ``y' = y + dt/2 (v_k(y) + v_{k+1}(y + dt v_k(y)))``; the
@@ -34,6 +36,8 @@ def integrate(velocities: torch.Tensor, spatial_size: Sequence[int] | None = Non
             velocities ``(B, T+1, D, *modes)`` (:func:`~monai_igg.geodesic.flash.shoot_band`), with
             ``spatial_size``.
         spatial_size: the grid ``S`` of band velocities (required for them, ignored otherwise).
+        forward: also integrate ``phi_t``; False returns ``(None, phi_inv)`` at half the cost (what warping the
+            source needs, e.g. the image term of training).
 
     Returns:
         ``(phi, phi_inv)``: displacement fields ``(B, T+1, D, *S)`` of ``phi_t`` and ``phi_t^-1``;
@@ -64,10 +68,10 @@ def integrate(velocities: torch.Tensor, spatial_size: Sequence[int] | None = Non
             return velocities[:, k]
 
         num_points = velocities.shape[1]
-    return _integrate(at, num_points)
+    return _integrate(at, num_points, forward)
 
 
-def _integrate(at, num_points: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _integrate(at, num_points: int, forward: bool = True) -> tuple[torch.Tensor | None, torch.Tensor]:
     """The time loop of :func:`integrate`; ``at(k)`` gives the full-resolution ``v_{t_k}`` ``(B, D, *S)``."""
     num_steps = num_points - 1
     dt = 1.0 / num_steps
@@ -79,18 +83,20 @@ def _integrate(at, num_points: int) -> tuple[torch.Tensor, torch.Tensor]:
     v_b = v0
     for k in range(num_steps):
         v_a, v_b = v_b, at(k + 1)
-        # forward: positions of the particles that started on the grid
-        y = grid + u
-        # At k = 0 the particles sit exactly on grid nodes, where linear interpolation has a kink
-        # (one-sided derivative); the sample there is v_a itself, so skip the interpolation.
-        k1 = v_a if k == 0 else sample_periodic(v_a, y)
-        k2 = sample_periodic(v_b, y + dt * k1)
-        u = u + 0.5 * dt * (k1 + k2)
+        if forward:
+            # forward: positions of the particles that started on the grid
+            y = grid + u
+            # At k = 0 the particles sit exactly on grid nodes, where linear interpolation has a kink
+            # (one-sided derivative); the sample there is v_a itself, so skip the interpolation.
+            k1 = v_a if k == 0 else sample_periodic(v_a, y)
+            k2 = sample_periodic(v_b, y + dt * k1)
+            u = u + 0.5 * dt * (k1 + k2)
         # inverse: where the particle at x at time t_{k+1} was at time t_k
         b1 = v_b
         b2 = sample_periodic(v_a, grid - dt * b1)
         back = -0.5 * dt * (b1 + b2)
-        u_inv = back + sample_periodic(u_inv, grid + back)
-        phis.append(u)
+        u_inv = back if k == 0 else back + sample_periodic(u_inv, grid + back)  # phi_0^-1 = id
+        if forward:
+            phis.append(u)
         phis_inv.append(u_inv)
-    return torch.stack(phis, dim=1), torch.stack(phis_inv, dim=1)
+    return (torch.stack(phis, dim=1) if forward else None), torch.stack(phis_inv, dim=1)

@@ -6,7 +6,7 @@ import torch
 from monai.utils import LossReduction
 from torch.nn.modules.loss import _Loss
 
-from monai_igg.geodesic import SHOOTING_METHODS, FluidMetric, shoot
+from monai_igg.geodesic import BAND_SHOOTING_METHODS, SHOOTING_METHODS, FluidMetric, shoot, shoot_band
 from monai_igg.losses.registration import reduce_loss
 
 __all__ = ["GeodesicLoss"]
@@ -24,9 +24,15 @@ class GeodesicLoss(_Loss):
     Per pair: ``MSE = mean over (t, components, voxels) |v_t - v_hat_t|^2`` (voxels^2) and
     ``relL2 = mean over t of ||v_t - v_hat_t|| / ||v_hat_t||``.
 
+    Band paths (complex ``(B, T+1, D, *modes)``, e.g. :meth:`NeurEPDiffAutoencoder.decode` ``(band=True)``)
+    are compared on the band: by Parseval the same numbers as for their full-resolution fields, without
+    making them. Their reference is shot on the band (FLASH, :func:`~monai_igg.geodesic.shoot_band`, with
+    the central-difference symbols of the full-resolution integrators) and needs ``method="flash"``.
+
     Args:
         metric: :class:`FluidMetric` of the geodesic.
-        method: shooting scheme of the reference, ``"euler"`` (the paper's), ``"rk4"`` or ``"lagrangian"``.
+        method: shooting scheme of the reference, ``"euler"`` (the paper's), ``"rk4"``, ``"lagrangian"``, or
+            ``"flash"`` (band paths only).
         mse_weight: weight of the MSE term (the paper's squared L2 distance, per voxel).
         relative_weight: weight of the relative L2 term (scale-free, so small and large
             deformations count alike); 0 by default because in joint training a scale-free
@@ -51,8 +57,8 @@ class GeodesicLoss(_Loss):
         super().__init__(reduction=LossReduction(reduction).value)
         if not isinstance(metric, FluidMetric):
             raise ValueError(f"metric must be a FluidMetric, got {type(metric).__name__}.")
-        if method not in SHOOTING_METHODS:
-            raise ValueError(f"method must be one of {SHOOTING_METHODS}, got {method!r}.")
+        if method not in SHOOTING_METHODS + BAND_SHOOTING_METHODS:
+            raise ValueError(f"method must be one of {SHOOTING_METHODS + BAND_SHOOTING_METHODS}, got {method!r}.")
         if mse_weight < 0 or relative_weight < 0 or mse_weight + relative_weight == 0:
             raise ValueError(
                 f"mse_weight and relative_weight must be >= 0 and not both 0, got {mse_weight}, {relative_weight}."
@@ -73,45 +79,74 @@ class GeodesicLoss(_Loss):
                 f"{name} must have shape (B, T+1, D, *S) with D = len(S) and T >= 1, got {tuple(velocities.shape)}."
             )
 
-    def reference(self, velocities: torch.Tensor) -> torch.Tensor:
+    def reference(self, velocities: torch.Tensor, spatial_shape: tuple[int, ...] | None = None) -> torch.Tensor:
         """Numerical EPDiff geodesic from ``velocities[:, 0]`` with the same T, no gradient.
 
         Args:
-            velocities: ``(B, T+1, D, *S)``.
+            velocities: ``(B, T+1, D, *S)``, or a band path ``(B, T+1, D, *modes)`` (complex).
+            spatial_shape: the grid ``S`` of a band path (its modes' frequencies); required for one.
 
         Returns:
-            ``(B, T+1, D, *S)``, ``[:, 0]`` equal to ``velocities[:, 0]``.
+            the same shape, ``[:, 0]`` equal to ``velocities[:, 0]``.
+
+        Raises:
+            ValueError: a band path without ``spatial_shape`` or with a method other than ``"flash"``, or a
+                full-resolution path with ``"flash"`` (which needs the band its velocities live in).
         """
         self._check_path(velocities, "velocities")
+        band = velocities.is_complex()
+        if band != (self.method in BAND_SHOOTING_METHODS):
+            raise ValueError(
+                f"method {self.method!r} shoots {'full-resolution' if not band else 'band'} paths; got "
+                f"{'a band' if band else 'a full-resolution'} path: use method='flash' for band paths (complex "
+                "velocities) and another method for full-resolution ones."
+            )
+        if band and spatial_shape is None:
+            raise ValueError("a band path (complex velocities) needs `spatial_shape`, the grid of its modes.")
         with torch.no_grad():
-            return shoot(velocities[:, 0].detach(), self.metric, num_steps=velocities.shape[1] - 1, method=self.method)
+            v0, steps = velocities[:, 0].detach(), velocities.shape[1] - 1
+            if band:
+                return shoot_band(v0, self.metric, spatial_shape, num_steps=steps, derivative="central")
+            return shoot(v0, self.metric, num_steps=steps, method=self.method)
 
-    def terms(self, velocities: torch.Tensor, reference: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def terms(
+        self, velocities: torch.Tensor, reference: torch.Tensor | None = None,
+        spatial_shape: tuple[int, ...] | None = None,
+    ) -> dict[str, torch.Tensor]:
         """Per-pair terms (no reduction).
 
         Args:
-            velocities: predicted path ``(B, T+1, D, *S)``.
+            velocities: predicted path ``(B, T+1, D, *S)``, or a band path (complex ``(B, T+1, D, *modes)``).
             reference: optional precomputed numerical path of the same shape (e.g. to reuse one
                 shooting for loss and metrics); shot from ``velocities[:, 0]`` if omitted.
+            spatial_shape: the grid ``S`` of a band path without ``reference`` (see :meth:`reference`).
 
         Returns:
             dict of ``(B,)`` tensors ``"mse"``, ``"relative_l2"`` and ``"loss"`` (weighted sum), plus
             ``"reference"`` (the target path, detached).
 
         Raises:
-            ValueError: wrong shapes, or ``reference`` of a different shape.
+            ValueError: wrong shapes, or ``reference`` of a different shape or kind (band / full resolution).
         """
         self._check_path(velocities, "velocities")
         if reference is None:
-            reference = self.reference(velocities)
-        elif reference.shape != velocities.shape:
+            reference = self.reference(velocities, spatial_shape)
+        elif reference.shape != velocities.shape or reference.is_complex() != velocities.is_complex():
             raise ValueError(
-                f"reference must have the shape of velocities {tuple(velocities.shape)}, got {tuple(reference.shape)}."
+                f"reference must have the shape and kind of velocities {tuple(velocities.shape)} "
+                f"({velocities.dtype}), got {tuple(reference.shape)} ({reference.dtype})."
             )
         reference = reference.detach()
         diff = velocities[:, 1:] - reference[:, 1:]
-        mse = diff.square().flatten(2).mean(2).mean(1)
-        rel = (diff.flatten(2).norm(dim=2) / (reference[:, 1:].flatten(2).norm(dim=2) + self.eps)).mean(1)
+        if diff.is_complex():
+            # Parseval with series coefficients: mean over voxels of |v|^2 is the sum over modes of |c|^2
+            sq = lambda x: (x.real.square() + x.imag.square()).flatten(3).sum(3)  # noqa: E731  (B, T, D)
+            d2, r2 = sq(diff), sq(reference[:, 1:])
+            mse = d2.mean(2).mean(1)
+            rel = (d2.sum(2).sqrt() / (r2.sum(2).sqrt() + self.eps)).mean(1)  # eps on the RMS, not the norm
+        else:
+            mse = diff.square().flatten(2).mean(2).mean(1)
+            rel = (diff.flatten(2).norm(dim=2) / (reference[:, 1:].flatten(2).norm(dim=2) + self.eps)).mean(1)
         return {
             "mse": mse,
             "relative_l2": rel,

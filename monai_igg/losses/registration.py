@@ -6,7 +6,7 @@ import torch
 from monai.utils import LossReduction
 from torch.nn.modules.loss import _Loss as _TorchLoss
 
-from monai_igg.geodesic import FluidMetric
+from monai_igg.geodesic import FluidMetric, band_energy
 
 __all__ = ["RegistrationLoss", "reduce_loss"]
 
@@ -68,7 +68,8 @@ class RegistrationLoss(_TorchLoss):
         Args:
             warped: deformed source ``s o phi_1^-1``, ``(B, C, *S)``.
             target: target image ``f``, ``(B, C, *S)``.
-            v0: initial velocity ``(B, D, *S)`` on the same grid.
+            v0: initial velocity ``(B, D, *S)`` on the same grid, or its band coefficients (complex
+                ``(B, D, *modes)``, :func:`~monai_igg.geodesic.to_band`), whose energy is taken on the band.
 
         Returns:
             dict of ``(B,)`` tensors: ``"similarity"`` (``||.||^2 / sigma^2``), ``"energy"``
@@ -86,13 +87,21 @@ class RegistrationLoss(_TorchLoss):
             raise ValueError(f"warped must be (B, C, *S) with 2 or 3 spatial dims, got {tuple(warped.shape)}.")
         spatial = tuple(warped.shape[2:])
         expected = (warped.shape[0], len(spatial), *spatial)
-        if tuple(v0.shape) != expected:
+        if v0.is_complex():  # band velocity: Parseval, no full-resolution field
+            if v0.shape[:2] != expected[:2] or v0.ndim != len(expected) or any(
+                    m > n for m, n in zip(v0.shape[2:], spatial)):
+                raise ValueError(
+                    f"band v0 must have shape (B, D, *modes) = ({expected[0]}, {expected[1]}, ...) with modes <= "
+                    f"{spatial} to match warped {tuple(warped.shape)}, got {tuple(v0.shape)}."
+                )
+        elif tuple(v0.shape) != expected:
             raise ValueError(
                 f"v0 must have shape {expected} to match warped {tuple(warped.shape)}, got {tuple(v0.shape)}."
             )
         scale = float(torch.Size(spatial).numel()) if self.normalize else 1.0
         similarity = (warped - target).square().flatten(1).sum(1) / (self.sigma**2 * scale)
-        energy = self.energy_weight * self.metric.energy(v0) / scale
+        e0 = band_energy(v0, self.metric, spatial) if v0.is_complex() else self.metric.energy(v0)
+        energy = self.energy_weight * e0 / scale
         return {"similarity": similarity, "energy": energy, "loss": similarity + energy}
 
     def forward(self, warped: torch.Tensor, target: torch.Tensor, v0: torch.Tensor) -> torch.Tensor:

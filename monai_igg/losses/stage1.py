@@ -48,7 +48,8 @@ class Stage1Loss(_Loss):
         eta: weight of the geodesic term (per-voxel MSE in voxels^2, small numbers): 100 balanced
             registration and geodesic accuracy on the 64^2 brain benchmark; 1e4 let the geodesic term
             override registration there.
-        geodesic_method: shooting scheme of the EPDiff reference (``"euler"`` | ``"rk4"`` | ``"lagrangian"``).
+        geodesic_method: shooting scheme of the EPDiff reference (``"euler"`` | ``"rk4"`` | ``"lagrangian"``, or
+            ``"flash"`` for band paths: :meth:`NeurEPDiffAutoencoder.forward` ``(band=True)``).
         mse_weight, relative_weight: weights inside the geodesic term (see :class:`GeodesicLoss`).
         normalize: per-voxel normalisation of the registration terms (see :class:`RegistrationLoss`).
         reduction: ``"mean"`` | ``"sum"`` | ``"none"`` over the batch.
@@ -91,11 +92,12 @@ class Stage1Loss(_Loss):
 
         Args:
             output: dict as returned by :meth:`NeurEPDiffAutoencoder.forward`: ``"velocities"``
-                ``(B, T+1, D, *S)`` (``[:, 0]`` is the decoded ``v0`` of the energy term; for the
-                geodesic term the learned path) and, for stages with an image term, ``"warped"`` or
-                ``"numerical_warped"`` ``(B, T+1, C, *S)``. When ``"numerical_warped"`` is present
-                (``path="both"``) the image term uses it: the paper's ``phi_1(theta_v)`` is the
-                EPDiff flow of the decoded ``v0``, which depends on encoder and decoder only.
+                ``(B, T+1, D, *S)`` or a band path (complex ``(B, T+1, D, *modes)``, ``band=True``); ``[:, 0]``
+                is the decoded ``v0`` of the energy term, the whole is the learned path of the geodesic term;
+                and, for stages with an image term, ``"warped"`` or ``"numerical_warped"`` ``(B, T+1, C, *S)``.
+                When ``"numerical_warped"`` is present (``path="both"``) the image term uses it: the paper's
+                ``phi_1(theta_v)`` is the EPDiff flow of the decoded ``v0``, which depends on encoder and decoder
+                only.
                 ``"numerical_velocities"``, if present, is the geodesic target (detached).
             target: target images ``(B, C, *S)``.
             stage: ``"autoencoder"``, ``"propagator"`` or ``"joint"``.
@@ -128,7 +130,7 @@ class Stage1Loss(_Loss):
         if "geodesic" in active:
             if reference is None:
                 reference = output.get("numerical_velocities")
-            geo = self.geodesic.terms(velocities, reference)
+            geo = self.geodesic.terms(velocities, reference, spatial_shape=tuple(target.shape[2:]))
             out["geodesic"] = self.eta * geo["loss"]
             out["reference"] = geo["reference"]
         out["loss"] = sum(out[k] for k in active)

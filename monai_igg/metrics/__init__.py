@@ -22,7 +22,13 @@ from .geodesic_error import (
     velocity_mae,
     velocity_relative_l2,
 )
-from .homology import TopologyErrorMetric, betti_numbers, frame_betti_numbers, topology_error_rate
+from .homology import (
+    TopologyErrorMetric,
+    betti_numbers,
+    frame_betti_numbers,
+    persistent_betti_numbers,
+    topology_error_rate,
+)
 from .inception import INCEPTION_INPUT_RANGE, INCEPTION_SIZE, InceptionFeatureExtractor, default_inception_path
 from .plot import plot_geodesic_errors
 from .ssim import ssim_per_frame
@@ -60,6 +66,7 @@ __all__ = [
     "nominal_coverage",
     "plot_band_reliability",
     "betti_numbers",
+    "persistent_betti_numbers",
     "frame_betti_numbers",
     "topology_error_rate",
     "TopologyErrorMetric",

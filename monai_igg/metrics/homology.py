@@ -14,6 +14,13 @@ numbers at that level. Connectivity of the foreground:
 - ``"face"``: voxels are vertices joined along the axes (gudhi's vertex filtration): 4 / 6-connectivity.
 
 The image box is not periodic here (masks are assumed to keep a background margin, as the data do).
+
+Thresholding an intensity image is fragile where the image crosses the threshold slowly: a smooth deformation can
+open or close a one-pixel hole there, so that even a true follow-up "changes topology". With ``threshold`` and
+``tolerance`` the masks are the super-level sets of the intensity image, and only the features that persist from
+``threshold + tolerance`` down to ``threshold - tolerance`` are counted (the persistent Betti numbers of the
+image's cubical filtration, from gudhi): by the stability of persistence, a perturbation of the intensities by
+less than ``tolerance`` cannot change them.
 """
 
 from __future__ import annotations
@@ -24,7 +31,8 @@ from monai.metrics import CumulativeIterationMetric
 from monai.metrics.utils import do_metric_reduction
 from monai.utils import MetricReduction
 
-__all__ = ["betti_numbers", "frame_betti_numbers", "topology_error_rate", "TopologyErrorMetric"]
+__all__ = ["betti_numbers", "persistent_betti_numbers", "frame_betti_numbers", "topology_error_rate",
+           "TopologyErrorMetric"]
 
 _CONNECTIVITY = ("full", "face")
 
@@ -55,10 +63,7 @@ def betti_numbers(mask, connectivity: str = "full") -> tuple[int, ...]:
     if connectivity not in _CONNECTIVITY:
         raise ValueError(f"connectivity must be one of {_CONNECTIVITY}, got {connectivity!r}.")
     arr = _as_numpy_mask(mask, "mask")
-    try:
-        import gudhi
-    except ModuleNotFoundError as err:  # optional dependency of the metrics extra
-        raise ModuleNotFoundError("betti_numbers needs gudhi: pip install 'monai-igg[metrics]'.") from err
+    gudhi = _gudhi()
     filtration = np.where(arr, 0.0, 1.0)
     if connectivity == "full":
         complex_ = gudhi.CubicalComplex(top_dimensional_cells=filtration)
@@ -70,13 +75,72 @@ def betti_numbers(mask, connectivity: str = "full") -> tuple[int, ...]:
     return tuple(int(b) for b in betti[: arr.ndim])
 
 
-def frame_betti_numbers(frame_masks, spatial_dims: int, connectivity: str = "full") -> np.ndarray:
+def _gudhi():
+    try:
+        import gudhi
+    except ModuleNotFoundError as err:  # optional dependency of the metrics extra
+        raise ModuleNotFoundError("betti numbers need gudhi: pip install 'monai-igg[metrics]'.") from err
+    return gudhi
+
+
+def persistent_betti_numbers(image, threshold: float, tolerance: float = 0.0,
+                             connectivity: str = "full") -> tuple[int, ...]:
+    """Betti numbers of the mask ``image >= threshold`` counting the features that persist over ``+- tolerance``.
+
+    The rank of the map from the homology of ``{image >= threshold + tolerance}`` to that of
+    ``{image >= threshold - tolerance}``: components, loops and cavities present at the higher level that are
+    still distinct at the lower one. ``tolerance=0`` gives the Betti numbers of the thresholded mask.
+
+    Args:
+        image: 2D ``(H, W)`` or 3D ``(X, Y, Z)`` intensity array or tensor.
+        threshold: the mask level.
+        tolerance: half the range of levels a feature must persist over, ``>= 0``.
+        connectivity: see :func:`betti_numbers`.
+
+    Returns:
+        ``(b0, b1)`` in 2D, ``(b0, b1, b2)`` in 3D.
+
+    Raises:
+        ValueError: an image that is not 2D or 3D, a negative or non-finite ``tolerance``, an unknown
+            ``connectivity``.
+        ModuleNotFoundError: gudhi is not installed.
+    """
+    if connectivity not in _CONNECTIVITY:
+        raise ValueError(f"connectivity must be one of {_CONNECTIVITY}, got {connectivity!r}.")
+    if not (np.isfinite(tolerance) and tolerance >= 0) or not np.isfinite(threshold):
+        raise ValueError(f"threshold must be finite and tolerance finite and >= 0, got {threshold}, {tolerance}.")
+    arr = image.detach().cpu().numpy() if isinstance(image, torch.Tensor) else np.asarray(image)
+    if arr.ndim not in (2, 3):
+        raise ValueError(f"image must be 2D or 3D, got shape {arr.shape}.")
+    gudhi = _gudhi()
+    filtration = -arr.astype(np.float64)  # super-level sets of the image are sub-level sets of its negative
+    if connectivity == "full":
+        complex_ = gudhi.CubicalComplex(top_dimensional_cells=filtration)
+    else:
+        complex_ = gudhi.CubicalComplex(vertices=filtration)
+    complex_.compute_persistence(homology_coeff_field=2, min_persistence=-1.0)
+    level, tol = float(threshold), float(tolerance)
+    betti = complex_.persistent_betti_numbers(-level - tol, -level + tol)
+    betti = list(betti) + [0] * (arr.ndim - len(betti))
+    return tuple(int(b) for b in betti[: arr.ndim])
+
+
+def _betti(x, connectivity: str, threshold: float | None, tolerance: float) -> tuple[int, ...]:
+    if threshold is None:
+        return betti_numbers(x, connectivity)
+    return persistent_betti_numbers(x, threshold, tolerance, connectivity)
+
+
+def frame_betti_numbers(frame_masks, spatial_dims: int, connectivity: str = "full", threshold: float | None = None,
+                        tolerance: float = 0.0) -> np.ndarray:
     """Betti numbers of every mask in a stack.
 
     Args:
-        frame_masks: ``(..., *S)`` masks with ``spatial_dims`` trailing spatial axes.
+        frame_masks: ``(..., *S)`` masks with ``spatial_dims`` trailing spatial axes (intensity images when
+            ``threshold`` is given).
         spatial_dims: 2 or 3.
         connectivity: see :func:`betti_numbers`.
+        threshold, tolerance: score intensity images by :func:`persistent_betti_numbers` (None: masks).
 
     Returns:
         integer array ``(..., spatial_dims)``.
@@ -93,17 +157,23 @@ def frame_betti_numbers(frame_masks, spatial_dims: int, connectivity: str = "ful
         raise ValueError(f"frame_masks must have at least {spatial_dims} axes, got shape {arr.shape}.")
     lead = arr.shape[: arr.ndim - spatial_dims]
     flat = arr.reshape(-1, *arr.shape[arr.ndim - spatial_dims :])
-    out = np.array([betti_numbers(m, connectivity) for m in flat], dtype=np.int64).reshape(*lead, spatial_dims)
+    out = np.array([_betti(m, connectivity, threshold, tolerance) for m in flat], dtype=np.int64)
+    out = out.reshape(*lead, spatial_dims)
     return out
 
 
-def topology_error_rate(frame_masks, template_mask, connectivity: str = "full") -> float:
+def topology_error_rate(frame_masks, template_mask, connectivity: str = "full", threshold: float | None = None,
+                        tolerance: float = 0.0) -> float:
     """Fraction of frames whose Betti numbers differ from the template's.
 
     Args:
-        frame_masks: ``(F, *S)`` or any ``(..., *S)`` stack of binary frame masks.
-        template_mask: ``(*S)`` binary mask of the template (2D or 3D; sets the spatial dims).
+        frame_masks: ``(F, *S)`` or any ``(..., *S)`` stack of binary frame masks (or intensity frames with
+            ``threshold``).
+        template_mask: ``(*S)`` binary mask of the template (2D or 3D; sets the spatial dims), or its intensity
+            image with ``threshold``.
         connectivity: see :func:`betti_numbers`.
+        threshold, tolerance: compare the persistent Betti numbers of intensity images
+            (:func:`persistent_betti_numbers`) instead of those of masks.
 
     Returns:
         a float in [0, 1].
@@ -111,16 +181,20 @@ def topology_error_rate(frame_masks, template_mask, connectivity: str = "full") 
     Raises:
         ValueError: spatial shapes differ, or no frame is given.
     """
-    template = _as_numpy_mask(template_mask, "template_mask")
+    template = (_as_numpy_mask(template_mask, "template_mask") if threshold is None
+                else np.asarray(template_mask.detach().cpu().numpy() if isinstance(template_mask, torch.Tensor)
+                                else template_mask, dtype=np.float64))
+    if template.ndim not in (2, 3):
+        raise ValueError(f"template_mask must be 2D or 3D, got shape {template.shape}.")
     arr = frame_masks.detach().cpu().numpy() if isinstance(frame_masks, torch.Tensor) else np.asarray(frame_masks)
     if arr.ndim < template.ndim or arr.shape[arr.ndim - template.ndim :] != template.shape:
         raise ValueError(
             f"frame_masks must end in the template's spatial shape {template.shape}, got shape {arr.shape}."
         )
-    frames = frame_betti_numbers(arr, template.ndim, connectivity).reshape(-1, template.ndim)
+    frames = frame_betti_numbers(arr, template.ndim, connectivity, threshold, tolerance).reshape(-1, template.ndim)
     if frames.shape[0] == 0:
         raise ValueError(f"frame_masks holds no frame, got shape {arr.shape}.")
-    reference = np.asarray(betti_numbers(template, connectivity))
+    reference = np.asarray(_betti(template, connectivity, threshold, tolerance))
     return float((frames != reference).any(-1).mean())
 
 
@@ -129,12 +203,14 @@ class TopologyErrorMetric(CumulativeIterationMetric):
 
     ``metric(y_pred, y)``: ``y_pred`` frames ``(B, T+1, 1, *S)`` (or ``(B, T+1, *S)``), ``y`` the template
     ``(B, 1, *S)``; both are binarised as ``> threshold`` (pass masks with ``threshold=0.5``, or intensity
-    images with a tissue threshold). Buffers ``(B, T+1)`` values: 1 where a frame's Betti numbers differ from
+    images with a tissue threshold; with ``tolerance > 0`` the intensity images are compared by
+    :func:`persistent_betti_numbers`). Buffers ``(B, T+1)`` values: 1 where a frame's Betti numbers differ from
     its template's, else 0; :meth:`aggregate` with ``"mean"`` gives the topology-error rate, ``"mean_batch"``
     the rate per frame.
 
     Args:
         threshold: foreground is ``> threshold``.
+        tolerance: ``> 0``: count only the features that persist over ``threshold +- tolerance``.
         connectivity: see :func:`betti_numbers`.
         reduction: MONAI ``MetricReduction`` for :meth:`aggregate`.
         get_not_nans: also return the count of non-NaN values.
@@ -146,8 +222,12 @@ class TopologyErrorMetric(CumulativeIterationMetric):
         connectivity: str = "full",
         reduction: MetricReduction | str = MetricReduction.MEAN,
         get_not_nans: bool = False,
+        tolerance: float = 0.0,
     ) -> None:
         super().__init__()
+        if not (np.isfinite(tolerance) and tolerance >= 0):
+            raise ValueError(f"tolerance must be finite and >= 0, got {tolerance}.")
+        self.tolerance = float(tolerance)
         if connectivity not in _CONNECTIVITY:
             raise ValueError(f"connectivity must be one of {_CONNECTIVITY}, got {connectivity!r}.")
         self.threshold = float(threshold)
@@ -169,8 +249,13 @@ class TopologyErrorMetric(CumulativeIterationMetric):
                 f"got {tuple(y_pred.shape)}."
             )
         dims = len(spatial)
-        betti = frame_betti_numbers((frames > self.threshold).cpu(), dims, self.connectivity)  # (B, T+1, dims)
-        reference = frame_betti_numbers((y[:, 0] > self.threshold).cpu(), dims, self.connectivity)  # (B, dims)
+        if self.tolerance > 0:
+            kw = {"threshold": self.threshold, "tolerance": self.tolerance}
+            betti = frame_betti_numbers(frames.float().cpu(), dims, self.connectivity, **kw)  # (B, T+1, dims)
+            reference = frame_betti_numbers(y[:, 0].float().cpu(), dims, self.connectivity, **kw)  # (B, dims)
+        else:
+            betti = frame_betti_numbers((frames > self.threshold).cpu(), dims, self.connectivity)
+            reference = frame_betti_numbers((y[:, 0] > self.threshold).cpu(), dims, self.connectivity)
         errors = (betti != reference[:, None]).any(-1)
         return torch.as_tensor(errors, dtype=torch.float32, device=y_pred.device)
 

@@ -25,18 +25,33 @@ would cost more than shooting EPDiff itself.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
-from typing import Any, Union
+from typing import Any
 
 import torch
 import torch.nn as nn
-from monai.networks.blocks import ADN
-from monai.networks.layers import Conv
 
-from monai_igg.geodesic import FluidMetric, integrate, linearized_registration_step, shoot, warp
+from monai_igg.geodesic import (
+    FluidMetric,
+    band_symbol,
+    from_band,
+    integrate,
+    linearized_registration_step,
+    pad_band,
+    shoot,
+    shoot_band,
+    to_band,
+    warp,
+)
 from monai_igg.geodesic.spectral import fourier_downsample, fourier_upsample, metric_symbol  # noqa: F401 (re-exported)
 from monai_igg.networks.fno import LatentGeodesicPropagator
+from monai_igg.networks.neurepdiff_blocks import (  # noqa: F401 (re-exported)
+    ActType,
+    NeurEPDiffDecoder,
+    NeurEPDiffEncoder,
+    PeriodicConvBlock,
+    _check_downsample,
+)
 
 __all__ = [
     "PeriodicConvBlock",
@@ -48,227 +63,14 @@ __all__ = [
     "OUTPUT_KEYS",
 ]
 
-ActType = Union[tuple, str, None]
+#: shooting methods of the numerical path that run on the decoder's band
+BAND_METHODS = ("flash",)
+#: the band's derivative symbol: that of the full-resolution integrators, so that FLASH of a decoded v0 is
+#: their EPDiff restricted to the band (see ``docs/conventions.md``)
+FLASH_DERIVATIVE = "central"
 
 #: keys of the dictionary returned by :meth:`NeurEPDiffAutoencoder.forward`
 OUTPUT_KEYS = ("latents", "velocities", "phi", "phi_inv", "warped")
-
-
-class PeriodicConvBlock(nn.Sequential):
-    """Convolution with circular padding followed by MONAI's ``ADN`` (norm / dropout / activation).
-
-    Args:
-        spatial_dims: 2 or 3.
-        in_channels: input channels.
-        out_channels: output channels.
-        kernel_size: odd kernel size.
-        strides: stride (2 halves every axis).
-        act: activation, ``None`` for a plain convolution.
-        norm: normalisation (MONAI ``Norm`` name or (name, kwargs)), ``None`` by default because
-            instance/batch statistics would erase the amplitude of a velocity, which is information.
-
-    Raises:
-        ValueError: for an even ``kernel_size``.
-    """
-
-    def __init__(
-        self,
-        spatial_dims: int,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: int = 3,
-        strides: int = 1,
-        act: ActType = "GELU",
-        norm: ActType = None,
-    ) -> None:
-        if kernel_size % 2 != 1:
-            raise ValueError(f"kernel_size must be odd, got {kernel_size}.")
-        conv = Conv[Conv.CONV, spatial_dims](
-            in_channels, out_channels, kernel_size=kernel_size, stride=strides,
-            padding=kernel_size // 2, padding_mode="circular",
-        )
-        layers: list[nn.Module] = [conv]
-        if act is not None or norm is not None:
-            layers.append(
-                ADN(ordering="NA", in_channels=out_channels, act=act, norm=norm, norm_dim=spatial_dims)
-            )
-        super().__init__(*layers)
-
-
-def _check_downsample(downsample: int) -> int:
-    if not isinstance(downsample, int) or downsample < 1 or downsample & (downsample - 1):
-        raise ValueError(f"downsample must be a power of two >= 1, got {downsample!r}.")
-    return int(math.log2(downsample))
-
-
-def _default_channels(levels: int, base: int = 16, cap: int = 128) -> tuple[int, ...]:
-    return tuple(min(base * 2**i, cap) for i in range(max(levels, 1)))
-
-
-def _resolve_channels(downsample: int, channels: Sequence[int] | None) -> tuple[int, tuple[int, ...]]:
-    """Levels of ``downsample`` and one channel count per level (defaults when ``channels`` is None)."""
-    levels = _check_downsample(downsample)
-    chans = tuple(channels) if channels is not None else _default_channels(levels)
-    if len(chans) != max(levels, 1):
-        raise ValueError(f"channels needs {max(levels, 1)} entries for downsample={downsample}, got {tuple(chans)}.")
-    return levels, chans
-
-
-class NeurEPDiffEncoder(nn.Module):
-    """``E(s, f) -> z0``: convolutional encoder of an image pair into a latent velocity.
-
-    ``log2(downsample)`` levels, each a stride-2 block (the first one reads the concatenated pair
-    directly, so no convolution runs at full resolution) followed by ``blocks_per_level``
-    stride-1 blocks; then a 1x1 head to ``latent_channels`` (no activation: the latent is signed).
-
-    Args:
-        spatial_dims: 2 or 3.
-        in_channels: channels of each image (the pair is concatenated: 2 * in_channels inputs).
-        latent_channels: C of ``z0``.
-        downsample: total downsampling factor, a power of two.
-        channels: feature channels per level (``log2(downsample)`` entries; one entry if 1).
-        blocks_per_level: stride-1 blocks after each downsampling block.
-        act, norm: see :class:`PeriodicConvBlock`.
-        extra_channels: channels of the optional ``features`` input concatenated after the pair (e.g. the
-            ``spatial_dims`` components of :func:`~monai_igg.geodesic.linearized_registration_step`).
-    """
-
-    def __init__(
-        self,
-        spatial_dims: int,
-        in_channels: int,
-        latent_channels: int,
-        downsample: int = 8,
-        channels: Sequence[int] | None = None,
-        blocks_per_level: int = 1,
-        act: ActType = "GELU",
-        norm: ActType = None,
-        extra_channels: int = 0,
-    ) -> None:
-        super().__init__()
-        levels, chans = _resolve_channels(downsample, channels)
-        if blocks_per_level < 0:
-            raise ValueError(f"blocks_per_level must be >= 0, got {blocks_per_level}.")
-        if extra_channels < 0:
-            raise ValueError(f"extra_channels must be >= 0, got {extra_channels}.")
-        self.extra_channels = int(extra_channels)
-        blocks: list[nn.Module] = []
-        prev = 2 * in_channels + self.extra_channels
-        for i in range(max(levels, 1)):
-            stride = 2 if levels > 0 else 1
-            blocks.append(PeriodicConvBlock(spatial_dims, prev, chans[i], strides=stride, act=act, norm=norm))
-            blocks.extend(
-                PeriodicConvBlock(spatial_dims, chans[i], chans[i], act=act, norm=norm) for _ in range(blocks_per_level)
-            )
-            prev = chans[i]
-        self.features = nn.Sequential(*blocks)
-        self.head = Conv[Conv.CONV, spatial_dims](prev, latent_channels, kernel_size=1)
-
-    def forward(self, source: torch.Tensor, target: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, C_in, *S) x 2 [+ (B, extra_channels, *S)] -> (B, latent_channels, *S / downsample).
-
-        Raises:
-            ValueError: ``features`` given without ``extra_channels``, or missing / of another channel count.
-        """
-        count = 0 if features is None else features.shape[1]
-        if count != self.extra_channels:
-            raise ValueError(f"features must have {self.extra_channels} channels, got {count}.")
-        inputs = [source, target] if features is None else [source, target, features.to(source.dtype)]
-        return self.head(self.features(torch.cat(inputs, dim=1)))
-
-
-class NeurEPDiffDecoder(nn.Module):
-    """``D(z_t) -> v_t``: latent velocity to a full-resolution velocity field.
-
-    Convolutions at the latent grid, then ``learned_levels`` stages of learned upsampling by 2
-    (transposed convolution, kernel 2, stride 2: periodic-exact) each followed by
-    ``blocks_per_level`` circular convolutions, a final convolution to
-    ``spatial_dims`` components, then :func:`fourier_upsample` for the remaining factor and the
-    metric smoothing ``v = L^-velocity_smoothing u`` (see the module docstring).
-
-    Why not learn every level: ``v = K u`` has almost no energy above a quarter of the image
-    Nyquist frequency (``K`` attenuates it by ~20x for the paper's metric), so band-limited
-    interpolation from a grid 2-4x coarser loses almost nothing, while full-resolution convolutions,
-    run for every one of the T + 1 time points, would make decoding slower than shooting EPDiff.
-
-    Args:
-        spatial_dims: 2 or 3.
-        latent_channels: C of ``z``.
-        downsample: upsampling factor, a power of two.
-        metric: :class:`FluidMetric` used for the output smoothing.
-        channels: feature channels per level, as for the encoder (used in reverse order).
-        velocity_smoothing: exponent ``e`` of ``v = L^-e u``; 0 disables the smoothing.
-        learned_levels: number of learned x2 stages (0 .. log2(downsample)); None: all but the
-            last two (at least 1 when ``downsample > 1``).
-        blocks_per_level: stride-1 blocks at the latent grid and after each upsampling.
-        act, norm: see :class:`PeriodicConvBlock`.
-
-    Raises:
-        ValueError: ``learned_levels`` out of range, negative ``velocity_smoothing``, wrong ``channels``.
-    """
-
-    def __init__(
-        self,
-        spatial_dims: int,
-        latent_channels: int,
-        downsample: int,
-        metric: FluidMetric,
-        channels: Sequence[int] | None = None,
-        velocity_smoothing: float = 1.0,
-        learned_levels: int | None = None,
-        blocks_per_level: int = 1,
-        act: ActType = "GELU",
-        norm: ActType = None,
-    ) -> None:
-        super().__init__()
-        levels, chans = _resolve_channels(downsample, channels)
-        if velocity_smoothing < 0:
-            raise ValueError(f"velocity_smoothing must be >= 0, got {velocity_smoothing}.")
-        if learned_levels is None:
-            learned_levels = max(levels - 2, min(levels, 1))
-        if not 0 <= learned_levels <= levels:
-            raise ValueError(
-                f"learned_levels must be in [0, {levels}] for downsample={downsample}, got {learned_levels}."
-            )
-        self.metric = metric
-        self.velocity_smoothing = float(velocity_smoothing)
-        self.learned_levels = int(learned_levels)
-        self.spectral_factor = 2 ** (levels - learned_levels)
-        # symbols of L^-e per (grid, device, dtype): not parameters, never saved
-        self._symbols: dict = {}
-        if blocks_per_level < 0:
-            raise ValueError(f"blocks_per_level must be >= 0, got {blocks_per_level}.")
-        top = chans[max(levels, 1) - 1]
-        blocks: list[nn.Module] = [PeriodicConvBlock(spatial_dims, latent_channels, top, act=act, norm=norm)]
-        blocks.extend(PeriodicConvBlock(spatial_dims, top, top, act=act, norm=norm) for _ in range(blocks_per_level))
-        prev = top
-        for i in reversed(range(levels - learned_levels, levels)):
-            out = chans[i - 1] if i > 0 else chans[0]
-            # kernel 2 / stride 2: every input voxel paints its own 2^d block, so the upsampling has
-            # no boundary (exact on the torus) and costs a 1x1-like convolution at the coarse grid
-            blocks.append(Conv[Conv.CONVTRANS, spatial_dims](prev, out, kernel_size=2, stride=2))
-            blocks.append(ADN(ordering="NA", in_channels=out, act=act, norm=norm, norm_dim=spatial_dims))
-            blocks.extend(
-                PeriodicConvBlock(spatial_dims, out, out, act=act, norm=norm) for _ in range(blocks_per_level)
-            )
-            prev = out
-        blocks.append(PeriodicConvBlock(spatial_dims, prev, spatial_dims, act=None, norm=None))
-        self.features = nn.Sequential(*blocks)
-
-    def _symbol(self, spatial_shape: tuple, device, dtype) -> torch.Tensor:
-        key = (spatial_shape, str(device), dtype)
-        sym = self._symbols.get(key)
-        if sym is None:
-            sym = metric_symbol(self.metric, spatial_shape, -self.velocity_smoothing, device=device, dtype=dtype)
-            self._symbols[key] = sym
-        return sym
-
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
-        """(N, latent_channels, *s) -> (N, spatial_dims, *s * downsample)."""
-        u = self.features(z)
-        size = tuple(n * self.spectral_factor for n in u.shape[2:])
-        sym = self._symbol(size, u.device, u.dtype) if self.velocity_smoothing > 0 else None
-        return fourier_upsample(u, size, multiplier=sym)
 
 
 class NeurEPDiffAutoencoder(nn.Module):
@@ -425,6 +227,23 @@ class NeurEPDiffAutoencoder(nn.Module):
         self._check_spatial(spatial_shape, "spatial_shape")
         return (self.latent_channels, *[n // self.downsample for n in spatial_shape])
 
+    def band_modes(self, spatial_shape: Sequence[int]) -> tuple[int, ...]:
+        """Fourier modes per axis of the band that decoded velocities live in, for images of shape ``S``.
+
+        The decoder Fourier-interpolates its last field from the grid ``S / spectral_factor`` and keeps every
+        frequency strictly below that grid's Nyquist frequency: ``n - 1`` modes for an even size ``n``. So
+        :meth:`decode` ``(band=True)`` is exact, and the band geodesics of ``shooting_method="flash"`` cost
+        the same whatever ``S`` (if the decoder learns at full resolution, ``spectral_factor`` 1, the band
+        drops the Nyquist bin of its output).
+
+        Raises:
+            ValueError: wrong number of axes or a size not divisible by ``downsample``.
+        """
+        spatial_shape = tuple(int(n) for n in spatial_shape)
+        self._check_spatial(spatial_shape, "spatial_shape")
+        grid = [n // self.decoder.spectral_factor for n in spatial_shape]
+        return tuple(n - 1 if n % 2 == 0 and n > 1 else n for n in grid)
+
     def _check_spatial(self, spatial_shape: tuple[int, ...], name: str) -> None:
         if len(spatial_shape) != self.spatial_dims:
             raise ValueError(f"{name} must have {self.spatial_dims} spatial axes, got {spatial_shape}.")
@@ -498,24 +317,33 @@ class NeurEPDiffAutoencoder(nn.Module):
         self._check_latent(z0, "z0", sequence=False)
         return self.propagator(z0, num_steps=num_steps)
 
-    def decode(self, z: torch.Tensor) -> torch.Tensor:
-        """Full-resolution velocities, one decoder shared over all time points.
+    def decode(self, z: torch.Tensor, band: bool = False, spatial_shape: Sequence[int] | None = None) -> torch.Tensor:
+        """Velocities, one decoder shared over all time points.
 
         Args:
             z: latent geodesic ``(B, T+1, C, *s)`` or a single latent ``(B, C, *s)``.
+            band: return the Fourier-series coefficients of the velocities on their band
+                (:meth:`band_modes`, the layout of :func:`~monai_igg.geodesic.to_band`) instead of the
+                full-resolution fields: no full-resolution FFT is taken, and ``from_band(.., S)`` of the
+                result equals ``decode(z)``.
+            spatial_shape: the image grid ``S`` of a band result (default ``s * downsample``).
 
         Returns:
-            ``(B, T+1, spatial_dims, *s * downsample)`` (or ``(B, spatial_dims, *S)`` for a single latent).
+            ``(B, T+1, spatial_dims, *s * downsample)`` (or ``(B, spatial_dims, *S)`` for a single latent);
+            for ``band=True`` complex ``(B, T+1, spatial_dims, *modes)`` (or ``(B, spatial_dims, *modes)``).
 
         Raises:
             ValueError: wrong rank or channel count.
         """
-        if isinstance(z, torch.Tensor) and z.ndim == self.spatial_dims + 2:
-            self._check_latent(z, "z", sequence=False)
-            return self._decode(z)
-        self._check_latent(z, "z", sequence=True)
+        single = isinstance(z, torch.Tensor) and z.ndim == self.spatial_dims + 2
+        self._check_latent(z, "z", sequence=not single)
+        size = (tuple(spatial_shape) if spatial_shape is not None
+                else tuple(n * self.downsample for n in z.shape[-self.spatial_dims:]))
+        fn = (lambda x: self._decode_band(x, size)) if band else self._decode
+        if single:
+            return fn(z)
         b, t = z.shape[:2]
-        v = self._decode(z.reshape(b * t, *z.shape[2:]))
+        v = fn(z.reshape(b * t, *z.shape[2:]))
         return v.reshape(b, t, *v.shape[1:])
 
     def _decode(self, z: torch.Tensor) -> torch.Tensor:
@@ -525,20 +353,46 @@ class NeurEPDiffAutoencoder(nn.Module):
             v = v + fourier_upsample(z[:, : self.spatial_dims], v.shape[2:])
         return v
 
-    def flow(self, source: torch.Tensor, velocities: torch.Tensor) -> dict[str, torch.Tensor]:
+    def _decode_band(self, z: torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
+        """:meth:`_decode` on the band: the series coefficients of ``u`` do not depend on the grid they are
+        sampled on, so ``K`` is applied as its symbol at the image grid's frequencies of the kept modes."""
+        modes = self.band_modes(size)
+        u = self.decoder.features(z)
+        c = to_band(u, modes)
+        if self.decoder.velocity_smoothing > 0:
+            c = c * band_symbol(self.metric, modes, size, -self.decoder.velocity_smoothing, u.device, u.dtype)
+        if self.registration_features:
+            small = tuple(n - 1 if n % 2 == 0 and n > 1 else n for n in z.shape[2:])  # as fourier_upsample
+            c = c + pad_band(to_band(z[:, : self.spatial_dims], small), modes)
+        return c
+
+    def _shoot(self, v0: torch.Tensor, size: tuple[int, ...], method: str, band: bool) -> torch.Tensor:
+        """The numerical EPDiff path from a decoded ``v0`` (full resolution, or band for ``band=True``)."""
+        if method not in BAND_METHODS:
+            return shoot(v0, self.metric, num_steps=self.num_steps, method=method)
+        # decoded velocities are band-limited (band_modes), so FLASH on that band loses nothing of v0
+        c0 = v0 if band else to_band(v0, self.band_modes(size))
+        cs = shoot_band(c0, self.metric, size, num_steps=self.num_steps, derivative=FLASH_DERIVATIVE)
+        return cs if band else from_band(cs.flatten(0, 1), size).reshape(*cs.shape[:3], *size)
+
+    def flow(self, source: torch.Tensor, velocities: torch.Tensor, final_only: bool = False) -> dict[str, torch.Tensor]:
         """Integrate velocities and deform the source at every time point.
 
         Args:
             source: ``(B, in_channels, *S)``.
-            velocities: ``(B, T+1, D, *S)``.
+            velocities: ``(B, T+1, D, *S)``, or band velocities ``(B, T+1, D, *modes)`` (complex).
+            final_only: only what an image term at ``t = 1`` needs: ``phi_inv`` and the last warped frame
+                (``warped`` ``(B, 1, in_channels, *S)``), no forward map: about half the cost of the flow.
 
         Returns:
             dict with ``phi``, ``phi_inv`` (displacements ``(B, T+1, D, *S)``) and ``warped``
-            (``source o phi_t^-1``, ``(B, T+1, in_channels, *S)``).
+            (``source o phi_t^-1``, ``(B, T+1, in_channels, *S)``); no ``phi`` for ``final_only``.
         """
-        phi, phi_inv = integrate(velocities)
+        phi, phi_inv = integrate(velocities, spatial_size=tuple(source.shape[2:]), forward=not final_only)
+        if final_only:
+            return {"phi_inv": phi_inv, "warped": warp(source.to(phi_inv.dtype), phi_inv[:, -1]).unsqueeze(1)}
         b, t = phi_inv.shape[:2]
-        src = source.to(velocities.dtype).unsqueeze(1).expand(b, t, *source.shape[1:])
+        src = source.to(phi_inv.dtype).unsqueeze(1).expand(b, t, *source.shape[1:])
         warped = warp(src.reshape(b * t, *source.shape[1:]), phi_inv.reshape(b * t, *phi_inv.shape[2:]))
         return {"phi": phi, "phi_inv": phi_inv, "warped": warped.reshape(b, t, *source.shape[1:])}
 
@@ -546,16 +400,19 @@ class NeurEPDiffAutoencoder(nn.Module):
         self,
         source: torch.Tensor,
         target: torch.Tensor,
-        deform: bool = True,
+        deform: bool | str = True,
         path: str = "latent",
         shooting_method: str = "rk4",
+        band: bool = False,
     ) -> dict[str, torch.Tensor]:
         """Encode, propagate, decode and (optionally) integrate and warp.
 
         Args:
             source: ``(B, in_channels, *S)`` template images.
             target: ``(B, in_channels, *S)`` target images.
-            deform: also integrate the flow and warp the source (skip for latent-only use).
+            deform: also integrate the flow and warp the source (False: skip, for latent-only use; ``"final"``:
+                only ``phi_inv`` and the last warped frame, :meth:`flow` ``(final_only=True)``, what the stage-1
+                image term needs).
             path: ``"latent"`` (default): the learned path ``D(G^t(z0))``; ``"numerical"``: the EPDiff
                 geodesic shot from the decoded ``v0 = D(z0)`` with ``shooting_method`` and the same T,
                 differentiable, so encoder and decoder can be trained as amortised LDDMM before the
@@ -563,7 +420,14 @@ class NeurEPDiffAutoencoder(nn.Module):
                 one from the same ``v0`` (the training target of the propagator and, in the paper's
                 loss, the deformation of the image term). A ``forward`` option rather than separate
                 methods so that a ``DistributedDataParallel`` wrapper sees every training pass.
-            shooting_method: ``"euler"`` | ``"rk4"`` | ``"lagrangian"`` for the numerical path.
+            shooting_method: ``"euler"`` | ``"rk4"`` | ``"lagrangian"`` | ``"flash"`` for the numerical path.
+                ``"flash"`` shoots on the decoder's band (:meth:`band_modes`; band RK4 with the central-difference
+                symbols of the full-resolution integrators), where decoded velocities live, so its cost does not
+                grow with the image.
+            band: keep every velocity on the band (:meth:`decode` ``(band=True)``): ``"velocities"`` and
+                ``"numerical_velocities"`` are then complex ``(B, T+1, D, *modes)``, full resolution is reached
+                only inside the flow, and the numerical path needs ``shooting_method="flash"``. The stage-1
+                losses accept band paths (Parseval); this is the cheap training pass of large 3D grids.
 
         Returns:
             dict with keys
@@ -580,22 +444,31 @@ class NeurEPDiffAutoencoder(nn.Module):
               ``"numerical_phi"``, ``"numerical_phi_inv"``, ``"numerical_warped"`` of that path.
 
         Raises:
-            ValueError: see :meth:`encode`; unknown ``path``.
+            ValueError: see :meth:`encode`; unknown ``path``; ``band`` with a numerical path not shot by ``"flash"``.
         """
         if path not in ("latent", "numerical", "both"):
             raise ValueError(f"path must be 'latent', 'numerical' or 'both', got {path!r}.")
+        if deform not in (True, False, "final"):
+            raise ValueError(f"deform must be True, False or 'final', got {deform!r}.")
+        if band and path != "latent" and shooting_method not in BAND_METHODS:
+            raise ValueError(
+                f"band=True keeps velocities on the band, so the numerical path needs shooting_method in "
+                f"{BAND_METHODS}, got {shooting_method!r}."
+            )
+        size = tuple(source.shape[2:])
         z0 = self.encode(source, target)
         if path == "numerical":
-            velocities = shoot(self.decode(z0), self.metric, num_steps=self.num_steps, method=shooting_method)
+            velocities = self._shoot(self.decode(z0, band=band, spatial_shape=size), size, shooting_method, band)
             out = {"latents": z0.unsqueeze(1), "velocities": velocities}
         else:
             z = self.propagate(z0)
-            out = {"latents": z, "velocities": self.decode(z)}
+            out = {"latents": z, "velocities": self.decode(z, band=band, spatial_shape=size)}
         if path == "both":
-            numerical = shoot(out["velocities"][:, 0], self.metric, num_steps=self.num_steps, method=shooting_method)
+            numerical = self._shoot(out["velocities"][:, 0], size, shooting_method, band)
             out["numerical_velocities"] = numerical
             if deform:
-                out.update({f"numerical_{k}": v for k, v in self.flow(source, numerical).items()})
+                flow = self.flow(source, numerical, final_only=deform == "final")
+                out.update({f"numerical_{k}": v for k, v in flow.items()})
         elif deform:
-            out.update(self.flow(source, out["velocities"]))
+            out.update(self.flow(source, out["velocities"], final_only=deform == "final"))
         return out

@@ -1,0 +1,191 @@
+"""3D at the size users have: time and peak memory of one stage-1 step, one stage-2 step and one sampled sequence.
+
+The 3D bundle's full configuration (``bundles/igg_brain_mri_3d/configs/train.json``: autoencoder latent 20,
+downsample 8, T = 7; its stage-2 UNet) on the embedded MNI template resized to ``N^3`` (the MNI 2 mm grid is 104^3;
+``--sizes 120`` is it padded to a size whose FFT and downsampling suit), batch 1, ``--threads`` CPU threads.
+
+- **stage 1**: one joint training iteration (the path the trainer runs, :class:`~monai_igg.engines.stage1.
+  Stage1Inferer` + :class:`~monai_igg.losses.Stage1Loss`, backward, AdamW step) against a target made by a
+  geodesic deformation of the template; once with ``shooting_method="rk4"`` (full-resolution numerical path, the
+  baseline) and once with ``"flash"`` (the whole pass on the decoder's band; full resolution only inside the
+  flow). The relative difference of their losses is printed beside the times.
+- **stage 2**: one training iteration of the bundle's latent diffusion UNet on a latent geodesic of that size.
+- **sampling**: one sequence (25 DDIM steps, decode, flow, warp, DetJac) with :class:`~monai_igg.engines.sampler.
+  IGGSampler`.
+
+Each (size, part) runs in a fresh subprocess, so its peak resident memory (``ru_maxrss``) is its own; the parent
+prints the table and the flash / rk4 ratios of the same run. Example::
+
+    python benchmarks/large_3d.py --sizes 64 96 128 --threads 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+BUNDLE = Path(__file__).resolve().parents[1] / "bundles" / "igg_brain_mri_3d" / "configs" / "train.json"
+
+
+def _configs() -> tuple[dict, dict, dict]:
+    cfg = json.loads(BUNDLE.read_text())
+    ae = {k: v for k, v in cfg["autoencoder_config"].items()}
+    metric = {k: float(v) for k, v in cfg["metric"].items()} if isinstance(cfg.get("metric"), dict) else None
+    return ae, cfg["diffusion_config"], {"metric": metric, "num_steps": cfg["num_steps"],
+                                         "training": cfg["autoencoder_training"]}
+
+
+def _pair(size: int):
+    from monai_igg.data.template import load_template
+    from monai_igg.geodesic import FluidMetric, integrate, shoot, warp
+
+    src = load_template(spatial_dims=3, size=size, keys=("image",))["image"].as_tensor()[None].float()
+    metric = FluidMetric(3.0, 1.0, 3.0)
+    v0 = metric.random_velocity(1, (size,) * 3, max_displacement=size / 32, generator=torch.Generator().manual_seed(0))
+    _, phi_inv = integrate(shoot(v0, metric, num_steps=8))
+    return src, warp(src, phi_inv[:, -1])
+
+
+def _autoencoder(size: int):
+    from monai_igg.geodesic import FluidMetric
+    from monai_igg.networks.autoencoder import NeurEPDiffAutoencoder
+
+    ae_cfg, _, extra = _configs()
+    metric = FluidMetric(**extra["metric"]) if extra["metric"] else FluidMetric(3.0, 1.0, 3.0)
+    torch.manual_seed(0)
+    return NeurEPDiffAutoencoder(spatial_dims=3, in_channels=1, num_steps=int(extra["num_steps"]), metric=metric,
+                                 **ae_cfg), extra
+
+
+def run_stage1(size: int, method: str) -> dict:
+    from monai_igg.engines.stage1 import Stage1Inferer
+    from monai_igg.losses import Stage1Loss
+
+    ae, extra = _autoencoder(size)
+    tr = extra["training"]
+    src, tgt = _pair(size)
+    loss_fn = Stage1Loss(ae.metric, sigma=float(tr.get("sigma", 0.05)), eta=float(tr.get("eta", 100.0)),
+                         geodesic_method=method)
+    inferer = Stage1Inferer(method)
+    opt = torch.optim.AdamW(ae.parameters(), lr=1e-4)
+    times = []
+    for _ in range(2):  # the first iteration also builds FFT plans and symbols
+        start = time.perf_counter()
+        out = inferer(src, ae, tgt, stage="joint")
+        terms = loss_fn.terms(out, tgt, stage="joint")
+        opt.zero_grad()
+        terms["loss"].mean().backward()
+        opt.step()
+        times.append(time.perf_counter() - start)
+        loss = float(terms["loss"].mean())
+    return {"time_s": times[-1], "loss_first": None, "loss": loss, "modes": list(ae.band_modes((size,) * 3))}
+
+
+def run_stage2(size: int) -> dict:
+    from monai_igg.networks.diffusion import LatentGeodesicDiffusion
+    from monai_igg.networks.schedulers import build_scheduler
+    from monai_igg.networks.text import TextEmbedding
+
+    ae, _ = _autoencoder(size)
+    _, dcfg, _ = _configs()
+    latent = ae.latent_shape((size,) * 3)
+    net = LatentGeodesicDiffusion(spatial_dims=3, latent_channels=latent[0], num_frames=ae.num_steps + 1,
+                                  latent_shape=latent[1:], image_shape=(size,) * 3, image_channels=1,
+                                  text_embed_dim=384, **dcfg)
+    sched = build_scheduler("ddpm", dcfg["num_train_timesteps"], dcfg["schedule"],
+                            prediction_type=dcfg["prediction_type"])
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(1, ae.num_steps + 1, *latent, generator=g)
+    template = torch.rand(1, 1, size, size, size, generator=g)
+    text = TextEmbedding(torch.randn(1, 8, 384, generator=g), torch.ones(1, 8, dtype=torch.bool),
+                         torch.randn(1, 384, generator=g))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-4)
+    times = []
+    for _ in range(2):
+        start = time.perf_counter()
+        noise = torch.randn(z.shape, generator=g)
+        t = torch.randint(0, dcfg["num_train_timesteps"], (1,), generator=g)
+        pred = net(sched.add_noise(z, noise, t), t, template=template, text=text)
+        loss = (pred - sched.get_velocity(z, noise, t)).square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        times.append(time.perf_counter() - start)
+    return {"time_s": times[-1], "parameters": sum(p.numel() for p in net.parameters())}
+
+
+def run_sampling(size: int) -> dict:
+    from monai_igg.engines.sampler import IGGSampler
+    from monai_igg.networks.diffusion import LatentGeodesicDiffusion
+
+    ae, _ = _autoencoder(size)
+    _, dcfg, _ = _configs()
+    latent = ae.latent_shape((size,) * 3)
+    net = LatentGeodesicDiffusion(spatial_dims=3, latent_channels=latent[0], num_frames=ae.num_steps + 1,
+                                  latent_shape=latent[1:], image_shape=(size,) * 3, image_channels=1,
+                                  text_embed_dim=384, **dcfg).eval()
+    src, _ = _pair(size)
+    sampler = IGGSampler(ae.eval(), net, text_encoder=None, progress=False, clip_latents=None)
+    start = time.perf_counter()
+    res = sampler.sample(src, None, None, num_samples=1, num_inference_steps=25,
+                         generator=torch.Generator().manual_seed(0))
+    return {"time_s": time.perf_counter() - start, "frames": int(res.images.shape[1])}
+
+
+def child(part: str, size: int, method: str, threads: int) -> None:
+    torch.set_num_threads(threads)
+    with torch.no_grad() if part == "sampling" else torch.enable_grad():
+        out = {"stage1": lambda: run_stage1(size, method), "stage2": lambda: run_stage2(size),
+               "sampling": lambda: run_sampling(size)}[part]()
+    out["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    print("RESULT " + json.dumps(out))
+
+
+def main(argv=None) -> list:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--sizes", type=int, nargs="+", default=[64, 96, 128])
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--parts", nargs="+", default=["stage1", "stage2", "sampling"])
+    p.add_argument("--child", nargs=3, metavar=("PART", "SIZE", "METHOD"), help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        child(args.child[0], int(args.child[1]), args.child[2], args.threads)
+        return []
+    rows = []
+    for size in args.sizes:
+        for part in args.parts:
+            for method in (("rk4", "flash") if part == "stage1" else ("-",)):
+                cmd = [sys.executable, __file__, "--threads", str(args.threads), "--child", part, str(size), method]
+                proc = subprocess.run(cmd, capture_output=True, text=True)
+                line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
+                if proc.returncode or not line:
+                    row = {"size": size, "part": part, "method": method, "error": proc.stderr.strip()[-400:]}
+                else:
+                    row = {"size": size, "part": part, "method": method, **json.loads(line[0][7:])}
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    print("\n| grid | part | method | time (s) | peak RSS (GB) |\n|---|---|---|---|---|")
+    for r in rows:
+        if "error" in r:
+            print(f"| {r['size']}^3 | {r['part']} | {r['method']} | failed: {r['error'][-120:]} | |")
+        else:
+            print(f"| {r['size']}^3 | {r['part']} | {r['method']} | {r['time_s']:.2f} | {r['peak_rss_gb']:.2f} |")
+    for size in args.sizes:
+        s1 = {r["method"]: r for r in rows if r["size"] == size and r["part"] == "stage1" and "error" not in r}
+        if {"rk4", "flash"} <= set(s1):
+            a, b = s1["rk4"], s1["flash"]
+            print(f"{size}^3 stage 1: flash / rk4 time {b['time_s'] / a['time_s']:.2f}x, peak memory "
+                  f"{b['peak_rss_gb'] / a['peak_rss_gb']:.2f}x, loss difference "
+                  f"{abs(b['loss'] - a['loss']) / abs(a['loss']):.2e} (relative), band modes {b['modes']}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
