@@ -85,13 +85,12 @@ def run_stage1(size: int, method: str) -> dict:
         opt.step()
         times.append(time.perf_counter() - start)
         loss = float(terms["loss"].mean())
-    return {"time_s": times[-1], "loss_first": None, "loss": loss, "modes": list(ae.band_modes((size,) * 3))}
+    return {"time_s": times[-1], "loss": loss, "modes": list(ae.band_modes((size,) * 3))}
 
 
-def run_stage2(size: int) -> dict:
+def _diffusion(size: int):
+    """The autoencoder, the bundle's stage-2 UNet for its latents of ``size^3`` images, and its config."""
     from monai_igg.networks.diffusion import LatentGeodesicDiffusion
-    from monai_igg.networks.schedulers import build_scheduler
-    from monai_igg.networks.text import TextEmbedding
 
     ae, _ = _autoencoder(size)
     _, dcfg, _ = _configs()
@@ -99,6 +98,14 @@ def run_stage2(size: int) -> dict:
     net = LatentGeodesicDiffusion(spatial_dims=3, latent_channels=latent[0], num_frames=ae.num_steps + 1,
                                   latent_shape=latent[1:], image_shape=(size,) * 3, image_channels=1,
                                   text_embed_dim=384, **dcfg)
+    return ae, net, dcfg, latent
+
+
+def run_stage2(size: int) -> dict:
+    from monai_igg.networks.schedulers import build_scheduler
+    from monai_igg.networks.text import TextEmbedding
+
+    ae, net, dcfg, latent = _diffusion(size)
     sched = build_scheduler("ddpm", dcfg["num_train_timesteps"], dcfg["schedule"],
                             prediction_type=dcfg["prediction_type"])
     g = torch.Generator().manual_seed(0)
@@ -123,16 +130,10 @@ def run_stage2(size: int) -> dict:
 
 def run_sampling(size: int) -> dict:
     from monai_igg.engines.sampler import IGGSampler
-    from monai_igg.networks.diffusion import LatentGeodesicDiffusion
 
-    ae, _ = _autoencoder(size)
-    _, dcfg, _ = _configs()
-    latent = ae.latent_shape((size,) * 3)
-    net = LatentGeodesicDiffusion(spatial_dims=3, latent_channels=latent[0], num_frames=ae.num_steps + 1,
-                                  latent_shape=latent[1:], image_shape=(size,) * 3, image_channels=1,
-                                  text_embed_dim=384, **dcfg).eval()
+    ae, net, _, _ = _diffusion(size)
     src, _ = _pair(size)
-    sampler = IGGSampler(ae.eval(), net, text_encoder=None, progress=False, clip_latents=None)
+    sampler = IGGSampler(ae.eval(), net.eval(), text_encoder=None, progress=False, clip_latents=None)
     start = time.perf_counter()
     res = sampler.sample(src, None, None, num_samples=1, num_inference_steps=25,
                          generator=torch.Generator().manual_seed(0))
