@@ -95,7 +95,7 @@ def table1_settings(full: bool = False) -> dict[str, Any]:
     if full:
         return {"num_samples": 16, "num_inference_steps": 50, "max_pairs": None, "patch_size": 1,
                 "dose_templates": 8, "dose_samples": 4, "epochs_factor": 1.0}
-    return {"num_samples": 4, "num_inference_steps": 25, "max_pairs": None, "patch_size": None,
+    return {"num_samples": 3, "num_inference_steps": 25, "max_pairs": None, "patch_size": None,
             "dose_templates": 3, "dose_samples": 2, "epochs_factor": 1.0}
 
 
