@@ -39,7 +39,7 @@ from monai_igg.data.datalist import load_longitudinal_datalist
 from monai_igg.data.io import load_image
 from monai_igg.data.simulate import simulate_brain_cohort
 from monai_igg.engines.stage1 import train_autoencoder
-from monai_igg.geodesic import FluidMetric, integrate, shoot, warp
+from monai_igg.geodesic import FLASH_MODEL_DERIVATIVE, FluidMetric, integrate, shoot, warp
 from monai_igg.metrics.geodesic_error import geodesic_errors
 from monai_igg.metrics.plot import plot_geodesic_errors
 from monai_igg.metrics.topology import folding_fraction
@@ -145,7 +145,8 @@ def speed_table(cfg: dict, device, repeats: int, with_3d: bool, with_128: bool =
             return shoot(ae.decode(z0), ae.metric, num_steps=t, method="euler")
 
         def flash(ae=ae, z0=z0, shape=shape, t=t):
-            return shoot_band(ae.decode(z0, band=True), ae.metric, shape, num_steps=t, derivative="central")
+            return shoot_band(ae.decode(z0, band=True), ae.metric, shape, num_steps=t,
+                              derivative=FLASH_MODEL_DERIVATIVE)
 
         row = {"case": f"{spatial_dims}D {'x'.join(map(str, shape))} batch {batch}",
                "band_modes": list(ae.band_modes(shape))}
@@ -188,7 +189,7 @@ def bundle_accuracy(bundle: str, cache: Path, device) -> dict:
         size = tuple(s.shape[2:])
         latent = from_band_path(c, size)
         flash = from_band_path(shoot_band(ae.decode(z0, band=True), ae.metric, size, num_steps=ae.num_steps,
-                                          derivative="central"), size)
+                                          derivative=FLASH_MODEL_DERIVATIVE), size)
         norm = ref.flatten(2).norm(dim=2)
         lat.append((latent - ref).flatten(2).norm(dim=2) / norm)
         fl.append((flash - ref).flatten(2).norm(dim=2) / norm)

@@ -28,7 +28,16 @@ from monai.utils import convert_to_tensor
 
 from monai_igg.baselines.vdm import ImageSpaceCodec
 from monai_igg.engines.latents import LatentDataset, compute_latents
-from monai_igg.geodesic import EnergyDriftWarning, FluidMetric, cfl_num_steps, integrate, register, shoot, warp
+from monai_igg.geodesic import (
+    EnergyDriftWarning,
+    FluidMetric,
+    cfl_num_steps,
+    energy_drift,
+    integrate,
+    register,
+    shoot,
+    warp,
+)
 from monai_igg.networks.covariates import CovariateSpec
 
 __all__ = ["geodesic_frames", "GeodesicFramesd", "frame_dataset", "FRAMES"]
@@ -38,16 +47,6 @@ FRAMES = "frames"
 #: largest factor by which a frame sequence's EPDiff path may change its (conserved) energy without a warning
 FRAMES_ENERGY_TOLERANCE = 1.1
 
-
-def _energy_drift(vs: torch.Tensor, metric: FluidMetric) -> float:
-    """Largest factor ``max(E_T / E_0, E_0 / E_T)`` over the batch of paths ``(B, T+1, D, *S)`` (1 for zero)."""
-    e0, e1 = metric.energy(vs[:, 0]), metric.energy(vs[:, -1])
-    keep = e0 > 0
-    if not bool(keep.any()):
-        return 1.0
-    ratio = e1[keep] / e0[keep]
-    worst = torch.maximum(ratio, 1.0 / ratio).max()
-    return float(worst) if bool(torch.isfinite(worst)) else math.inf
 
 
 def geodesic_frames(source: torch.Tensor, v0: torch.Tensor, metric: FluidMetric, num_steps: int,
@@ -86,7 +85,7 @@ def geodesic_frames(source: torch.Tensor, v0: torch.Tensor, metric: FluidMetric,
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", EnergyDriftWarning)  # measured below, with a message about the frames
         vs = shoot(v0, metric, num_steps=t * r, method=method)
-    drift = _energy_drift(vs, metric)
+    drift = energy_drift(vs, metric)
     if drift > FRAMES_ENERGY_TOLERANCE:
         # more steps do not help here (measured on registered plant pairs: the drift stayed ~100x at 160 steps):
         # the momentum of a rough v0 steepens to the grid scale, which the discrete EPDiff does not conserve

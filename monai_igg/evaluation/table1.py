@@ -94,9 +94,9 @@ def table1_settings(full: bool = False) -> dict[str, Any]:
     """Sampling and size settings of the CPU default and of ``--full``."""
     if full:
         return {"num_samples": 16, "num_inference_steps": 50, "max_pairs": None, "patch_size": 1,
-                "dose_templates": 8, "dose_samples": 4, "epochs_factor": 1.0}
+                "dose_templates": 8, "dose_samples": 4}
     return {"num_samples": 3, "num_inference_steps": 25, "max_pairs": None, "patch_size": None,
-            "dose_templates": 3, "dose_samples": 2, "epochs_factor": 1.0}
+            "dose_templates": 3, "dose_samples": 2}
 
 
 def _bundle_parser(bundle_dir: Path, output_dir: Path) -> Any:

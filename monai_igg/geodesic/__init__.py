@@ -7,7 +7,16 @@ One boundary model throughout: the periodic torus with unit voxel spacing.
 
 from ._checks import EnergyDriftWarning, NonFiniteError
 from .differential import divergence, jacobian_determinant, jacobian_matrix, spatial_gradient
-from .epdiff import BAND_SHOOTING_METHODS, ENERGY_DRIFT_LIMIT, SHOOTING_METHODS, coadjoint, epdiff_rhs, shoot
+from .epdiff import (
+    BAND_SHOOTING_METHODS,
+    ENERGY_DRIFT_LIMIT,
+    FLASH_MODEL_DERIVATIVE,
+    SHOOTING_METHODS,
+    coadjoint,
+    energy_drift,
+    epdiff_rhs,
+    shoot,
+)
 from .flash import band_energy, band_symbol, from_band, pad_band, shoot_band, to_band
 from .flow import integrate
 from .interpolation import compose, sample_periodic, warp
@@ -25,6 +34,8 @@ __all__ = [
     "epdiff_rhs",
     "coadjoint",
     "SHOOTING_METHODS",
+    "FLASH_MODEL_DERIVATIVE",
+    "energy_drift",
     "BAND_SHOOTING_METHODS",
     "to_band",
     "from_band",

@@ -22,6 +22,7 @@ float32 and returned in their own dtype.
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Sequence
 
@@ -33,11 +34,17 @@ from .flash import _from_band, band_modes, shoot_band, to_band
 from .interpolation import _identity_grid, sample_periodic
 from .metric import FluidMetric
 
-__all__ = ["epdiff_rhs", "coadjoint", "shoot", "SHOOTING_METHODS", "BAND_SHOOTING_METHODS", "ENERGY_DRIFT_LIMIT"]
+__all__ = [
+    "epdiff_rhs", "coadjoint", "shoot", "energy_drift", "SHOOTING_METHODS", "BAND_SHOOTING_METHODS",
+    "ENERGY_DRIFT_LIMIT", "FLASH_MODEL_DERIVATIVE",
+]
 
 # The full-resolution integrators; ``shoot`` also accepts the band-limited ones, which need ``modes``.
 SHOOTING_METHODS = ("euler", "rk4", "lagrangian")
 BAND_SHOOTING_METHODS = ("flash",)
+#: the band derivative symbol that makes FLASH the full-resolution integrators' EPDiff restricted to the band
+#: (their periodic central differences); what NeurEPDiff's band paths and their losses use
+FLASH_MODEL_DERIVATIVE = "central"
 
 # The three integrators conserve (L v, v) to a few percent on fields they resolve, and still to a
 # factor ~3 on very rough fields with a weak metric; every diverged run measured was off by > 10^3.
@@ -240,17 +247,24 @@ def _divergence_error(vs: torch.Tensor, v0: torch.Tensor, num_steps: int, method
     )
 
 
-def _warn_energy_drift(vs: torch.Tensor, metric: FluidMetric, num_steps: int, method: str) -> None:
+def energy_drift(vs: torch.Tensor, metric: FluidMetric) -> float:
+    """Largest factor ``max(E_T / E_0, E_0 / E_T)`` of the kinetic energy ``(L v, v)``, which EPDiff conserves,
+    over a batch of paths ``(B, T+1, D, *S)``; 1 for zero or empty paths, inf for a vanished energy."""
     if vs.shape[0] == 0:
-        return
+        return 1.0
     with torch.no_grad():
         e0 = metric.energy(vs[:, 0].detach())
         e1 = metric.energy(vs[:, -1].detach())
     keep = e0 > 0  # a zero field has no energy to drift from
     if not bool(keep.any()):
-        return
+        return 1.0
     ratio = e1[keep] / e0[keep]
-    worst = float(torch.maximum(ratio, 1.0 / ratio).max())  # a vanished energy gives inf: warns
+    worst = float(torch.maximum(ratio, 1.0 / ratio).max())
+    return worst if math.isfinite(worst) else math.inf
+
+
+def _warn_energy_drift(vs: torch.Tensor, metric: FluidMetric, num_steps: int, method: str) -> None:
+    worst = energy_drift(vs, metric)
     if worst > ENERGY_DRIFT_LIMIT:
         warnings.warn(
             f"shoot({method!r}): the kinetic energy (L v, v), which EPDiff conserves, changed by a factor "

@@ -6,7 +6,14 @@ import torch
 from monai.utils import LossReduction
 from torch.nn.modules.loss import _Loss
 
-from monai_igg.geodesic import BAND_SHOOTING_METHODS, SHOOTING_METHODS, FluidMetric, shoot, shoot_band
+from monai_igg.geodesic import (
+    BAND_SHOOTING_METHODS,
+    FLASH_MODEL_DERIVATIVE,
+    SHOOTING_METHODS,
+    FluidMetric,
+    shoot,
+    shoot_band,
+)
 from monai_igg.losses.registration import reduce_loss
 
 __all__ = ["GeodesicLoss"]
@@ -106,7 +113,7 @@ class GeodesicLoss(_Loss):
         with torch.no_grad():
             v0, steps = velocities[:, 0].detach(), velocities.shape[1] - 1
             if band:
-                return shoot_band(v0, self.metric, spatial_shape, num_steps=steps, derivative="central")
+                return shoot_band(v0, self.metric, spatial_shape, num_steps=steps, derivative=FLASH_MODEL_DERIVATIVE)
             return shoot(v0, self.metric, num_steps=steps, method=self.method)
 
     def terms(

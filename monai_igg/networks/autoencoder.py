@@ -32,6 +32,7 @@ import torch
 import torch.nn as nn
 
 from monai_igg.geodesic import (
+    FLASH_MODEL_DERIVATIVE,
     FluidMetric,
     band_symbol,
     from_band,
@@ -65,9 +66,11 @@ __all__ = [
 
 #: shooting methods of the numerical path that run on the decoder's band
 BAND_METHODS = ("flash",)
-#: the band's derivative symbol: that of the full-resolution integrators, so that FLASH of a decoded v0 is
-#: their EPDiff restricted to the band (see ``docs/conventions.md``)
-FLASH_DERIVATIVE = "central"
+
+def _below_nyquist(grid) -> tuple[int, ...]:
+    """Band modes of the frequencies strictly below a grid's Nyquist frequency (``n - 1`` for an even size)."""
+    return tuple(int(n) - 1 if int(n) % 2 == 0 and int(n) > 1 else int(n) for n in grid)
+
 
 #: keys of the dictionary returned by :meth:`NeurEPDiffAutoencoder.forward`
 OUTPUT_KEYS = ("latents", "velocities", "phi", "phi_inv", "warped")
@@ -241,8 +244,7 @@ class NeurEPDiffAutoencoder(nn.Module):
         """
         spatial_shape = tuple(int(n) for n in spatial_shape)
         self._check_spatial(spatial_shape, "spatial_shape")
-        grid = [n // self.decoder.spectral_factor for n in spatial_shape]
-        return tuple(n - 1 if n % 2 == 0 and n > 1 else n for n in grid)
+        return _below_nyquist(n // self.decoder.spectral_factor for n in spatial_shape)
 
     def _check_spatial(self, spatial_shape: tuple[int, ...], name: str) -> None:
         if len(spatial_shape) != self.spatial_dims:
@@ -362,7 +364,7 @@ class NeurEPDiffAutoencoder(nn.Module):
         if self.decoder.velocity_smoothing > 0:
             c = c * band_symbol(self.metric, modes, size, -self.decoder.velocity_smoothing, u.device, u.dtype)
         if self.registration_features:
-            small = tuple(n - 1 if n % 2 == 0 and n > 1 else n for n in z.shape[2:])  # as fourier_upsample
+            small = _below_nyquist(z.shape[2:])  # the frequencies fourier_upsample keeps
             c = c + pad_band(to_band(z[:, : self.spatial_dims], small), modes)
         return c
 
@@ -372,7 +374,7 @@ class NeurEPDiffAutoencoder(nn.Module):
             return shoot(v0, self.metric, num_steps=self.num_steps, method=method)
         # decoded velocities are band-limited (band_modes), so FLASH on that band loses nothing of v0
         c0 = v0 if band else to_band(v0, self.band_modes(size))
-        cs = shoot_band(c0, self.metric, size, num_steps=self.num_steps, derivative=FLASH_DERIVATIVE)
+        cs = shoot_band(c0, self.metric, size, num_steps=self.num_steps, derivative=FLASH_MODEL_DERIVATIVE)
         return cs if band else from_band(cs.flatten(0, 1), size).reshape(*cs.shape[:3], *size)
 
     def flow(self, source: torch.Tensor, velocities: torch.Tensor, final_only: bool = False) -> dict[str, torch.Tensor]:
