@@ -8,7 +8,9 @@ downsample 8, T = 7; its stage-2 UNet) on the embedded MNI template resized to `
   Stage1Inferer` + :class:`~monai_igg.losses.Stage1Loss`, backward, AdamW step) against a target made by a
   geodesic deformation of the template; once with ``shooting_method="rk4"`` (full-resolution numerical path, the
   baseline) and once with ``"flash"`` (the whole pass on the decoder's band; full resolution only inside the
-  flow). The relative difference of their losses is printed beside the times.
+  flow), and ``"flash-flow2"``: ``"flash"`` with the flow integrated on the grid ``N/2`` (``flow_downsample=2``;
+  it holds the decoder's band) and Fourier-interpolated to ``N``. The relative difference of the losses against
+  ``"rk4"`` is printed beside the times.
 - **stage 2**: one training iteration of the bundle's latent diffusion UNet on a latent geodesic of that size.
 - **sampling**: one sequence (25 DDIM steps, decode, flow, warp, DetJac) with :class:`~monai_igg.engines.sampler.
   IGGSampler`.
@@ -50,7 +52,23 @@ def _pair(size: int):
     metric = FluidMetric(3.0, 1.0, 3.0)
     v0 = metric.random_velocity(1, (size,) * 3, max_displacement=size / 32, generator=torch.Generator().manual_seed(0))
     _, phi_inv = integrate(shoot(v0, metric, num_steps=8))
-    return src, warp(src, phi_inv[:, -1])
+    return src, warp(src, phi_inv[:, -1]), v0
+
+
+def flow_error(ae, src, v0, flow_downsample: int) -> dict:
+    """The coarse flow against the full one on the pair's own geodesic, taken to the decoder's band: relative
+    error of ``phi_1^-1``'s displacement and of the warped source (against its change ``|s o phi^-1 - s|``)."""
+    from monai_igg.geodesic import shoot_band, to_band
+
+    size = tuple(src.shape[2:])
+    with torch.no_grad():
+        cs = shoot_band(to_band(v0, ae.band_modes(size)), ae.metric, size, num_steps=ae.num_steps)
+        full = ae.flow(src, cs, final_only=True)
+        coarse = ae.flow(src, cs, final_only=True, flow_downsample=flow_downsample)
+    rel = lambda a, b: float((a - b).norm() / b.norm())  # noqa: E731
+    return {"phi_inv_error": rel(coarse["phi_inv"], full["phi_inv"]),
+            "warped_error": float((coarse["warped"] - full["warped"]).norm() / (full["warped"][:, 0] - src).norm()),
+            "max_displacement": float(full["phi_inv"].norm(dim=2).max())}
 
 
 def _autoencoder(size: int):
@@ -64,16 +82,22 @@ def _autoencoder(size: int):
                                  **ae_cfg), extra
 
 
-def run_stage1(size: int, method: str) -> dict:
+#: stage-1 variants: name -> (shooting_method, flow_downsample)
+STAGE1_VARIANTS = {"rk4": ("rk4", 1), "flash": ("flash", 1), "flash-flow2": ("flash", 2)}
+
+
+def run_stage1(size: int, variant: str) -> dict:
     from monai_igg.engines.stage1 import Stage1Inferer
     from monai_igg.losses import Stage1Loss
 
+    method, flow_downsample = STAGE1_VARIANTS[variant]
+
     ae, extra = _autoencoder(size)
     tr = extra["training"]
-    src, tgt = _pair(size)
+    src, tgt, v0 = _pair(size)
     loss_fn = Stage1Loss(ae.metric, sigma=float(tr.get("sigma", 0.05)), eta=float(tr.get("eta", 100.0)),
                          geodesic_method=method)
-    inferer = Stage1Inferer(method)
+    inferer = Stage1Inferer(method, flow_downsample=flow_downsample)
     opt = torch.optim.AdamW(ae.parameters(), lr=1e-4)
     times = []
     for _ in range(2):  # the first iteration also builds FFT plans and symbols
@@ -85,7 +109,10 @@ def run_stage1(size: int, method: str) -> dict:
         opt.step()
         times.append(time.perf_counter() - start)
         loss = float(terms["loss"].mean())
-    return {"time_s": times[-1], "loss": loss, "modes": list(ae.band_modes((size,) * 3))}
+    out = {"time_s": times[-1], "loss": loss, "modes": list(ae.band_modes((size,) * 3))}
+    if flow_downsample > 1:
+        out.update(flow_error(ae, src, v0, flow_downsample))
+    return out
 
 
 def _diffusion(size: int):
@@ -132,7 +159,7 @@ def run_sampling(size: int) -> dict:
     from monai_igg.engines.sampler import IGGSampler
 
     ae, net, _, _ = _diffusion(size)
-    src, _ = _pair(size)
+    src, _, _ = _pair(size)
     sampler = IGGSampler(ae.eval(), net.eval(), text_encoder=None, progress=False, clip_latents=None)
     start = time.perf_counter()
     res = sampler.sample(src, None, None, num_samples=1, num_inference_steps=25,
@@ -162,7 +189,7 @@ def main(argv=None) -> list:
     rows = []
     for size in args.sizes:
         for part in args.parts:
-            for method in (("rk4", "flash") if part == "stage1" else ("-",)):
+            for method in (tuple(STAGE1_VARIANTS) if part == "stage1" else ("-",)):
                 cmd = [sys.executable, __file__, "--threads", str(args.threads), "--child", part, str(size), method]
                 proc = subprocess.run(cmd, capture_output=True, text=True)
                 line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
@@ -180,11 +207,17 @@ def main(argv=None) -> list:
             print(f"| {r['size']}^3 | {r['part']} | {r['method']} | {r['time_s']:.2f} | {r['peak_rss_gb']:.2f} |")
     for size in args.sizes:
         s1 = {r["method"]: r for r in rows if r["size"] == size and r["part"] == "stage1" and "error" not in r}
-        if {"rk4", "flash"} <= set(s1):
-            a, b = s1["rk4"], s1["flash"]
-            print(f"{size}^3 stage 1: flash / rk4 time {b['time_s'] / a['time_s']:.2f}x, peak memory "
-                  f"{b['peak_rss_gb'] / a['peak_rss_gb']:.2f}x, loss difference "
-                  f"{abs(b['loss'] - a['loss']) / abs(a['loss']):.2e} (relative), band modes {b['modes']}")
+        for name in [m for m in STAGE1_VARIANTS if m != "rk4"]:
+            if {"rk4", name} <= set(s1):
+                a, b = s1["rk4"], s1[name]
+                print(f"{size}^3 stage 1: {name} / rk4 time {b['time_s'] / a['time_s']:.2f}x, peak memory "
+                      f"{b['peak_rss_gb'] / a['peak_rss_gb']:.2f}x, loss difference "
+                      f"{abs(b['loss'] - a['loss']) / abs(a['loss']):.2e} (relative; at the initialisation, whose "
+                      f"velocities are near zero), band modes {b['modes']}")
+                if "phi_inv_error" in b:
+                    print(f"  its coarse flow against the full one on the pair's geodesic (max |u| "
+                          f"{b['max_displacement']:.2f} voxels): phi_1^-1 {b['phi_inv_error']:.2%}, warped source "
+                          f"{b['warped_error']:.2%} of its change")
     return rows
 
 

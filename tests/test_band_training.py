@@ -154,3 +154,27 @@ def test_band_errors_name_the_argument():
     with pytest.raises(ValueError, match="full-resolution"):
         GeodesicLoss(METRIC, method="flash").terms(ae(s, f, path="latent", deform=False)["velocities"])
     assert Stage1Inferer("flash").shooting_method == "flash"
+
+
+def test_coarse_flow_of_the_autoencoder_is_close_to_the_full_one_and_trains():
+    ae = _ae(max_displacement=3.0)
+    s, f = _pair((64, 64), seed=3)
+    c = ae.decode(ae.propagate(ae.encode(s, f)), band=True)
+    assert ae.band_modes((64, 64)) == (15, 15)  # 16^2 of the decoder's last grid, below Nyquist
+    full = ae.flow(s, c, final_only=True)
+    coarse = ae.flow(s, c, final_only=True, flow_downsample=2)  # 32^2 holds the 15-mode band
+    assert coarse["warped"].shape == full["warped"].shape
+    moved = float((full["warped"][:, -1] - s).norm())
+    assert float((coarse["warped"][:, -1] - full["warped"][:, -1]).norm()) < 0.05 * moved
+    with pytest.raises(ValueError, match="flow_downsample"):
+        ae(s, f, deform="final", flow_downsample=8)  # 8^2 is smaller than the band
+    with pytest.raises(ValueError, match="flow_downsample"):
+        ae(s, f, flow_downsample=3)  # does not divide 64
+    with pytest.raises(ValueError, match="flow_downsample"):
+        Stage1Inferer(flow_downsample=0)
+    # the trainer's inferer passes it on: one joint step runs with the coarse flow and its loss is close
+    out = Stage1Inferer("flash", flow_downsample=2)(s, ae, f, stage="joint")
+    ref = Stage1Inferer("flash")(s, ae, f, stage="joint")
+    assert out["numerical_warped"].shape == ref["numerical_warped"].shape
+    diff = float((out["numerical_warped"] - ref["numerical_warped"]).norm())
+    assert diff < 0.05 * float((ref["numerical_warped"][:, -1] - s).norm())

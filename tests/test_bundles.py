@@ -86,6 +86,7 @@ def _tiny(bundle: str) -> dict:
             "mse_weight": 1.0,
             "relative_weight": 0.0,
             "shooting_method": "euler",
+            "flow_downsample": 1,
             "checkpoint_interval": 1,
             "n_saved": None,
             "val_interval": 3,

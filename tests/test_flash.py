@@ -202,3 +202,46 @@ def test_pad_band_keeps_the_field():
         torch.testing.assert_close(to_band(from_band(big, shape), small), c)
     with pytest.raises(ValueError, match="modes"):
         pad_band(c, (3, 3))
+
+
+@pytest.mark.parametrize("shape,modes", [((64, 64), 15), ((32, 32, 32), 7)])
+def test_flow_on_a_coarser_grid_converges_to_the_full_resolution_flow(shape, modes):
+    cs = shoot_band(to_band(smooth_field(shape, 3.0), modes), METRIC, shape, num_steps=6)
+    phi, phi_inv = integrate(cs, spatial_size=shape)
+    assert float(phi_inv[:, -1].abs().max()) > 1.0  # the flow moves by more than a voxel
+    errors = []
+    for factor in (4, 2):
+        grid = tuple(n // factor for n in shape)
+        phi_c, phi_inv_c = integrate(cs, spatial_size=shape, grid_size=grid)
+        assert phi_c.shape == phi.shape and phi_inv_c.shape == phi_inv.shape
+        assert float(phi_inv_c[:, 0].abs().max()) == 0.0  # phi_0^-1 = id exactly
+        errors.append((rel(phi_c[:, -1], phi[:, -1]), rel(phi_inv_c[:, -1], phi_inv[:, -1])))
+    # a grid that holds the band twice over: within 2 % of the full-resolution flow, and closer than the 4x one
+    assert max(errors[1]) <= 0.02, errors
+    assert errors[1][0] < errors[0][0] and errors[1][1] < errors[0][1], errors
+    # real velocities are taken to the coarse grid by spectral truncation: the same flow for band-limited ones
+    vs = from_band(cs.flatten(0, 1), shape).reshape(*cs.shape[:3], *shape)
+    grid = tuple(n // 2 for n in shape)
+    for a, b in zip(integrate(vs, grid_size=grid), integrate(cs, spatial_size=shape, grid_size=grid)):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+    # last_only: the t = 1 displacements alone, on the coarse grid as on the full one
+    for g in (grid, shape):
+        phi_l, phi_inv_l = integrate(cs, spatial_size=shape, grid_size=g, last_only=True)
+        phi_a, phi_inv_a = integrate(cs, spatial_size=shape, grid_size=g)
+        assert phi_l.shape[1] == 1 and phi_inv_l.shape[1] == 1
+        torch.testing.assert_close(phi_l, phi_a[:, -1:], rtol=0, atol=1e-12)
+        torch.testing.assert_close(phi_inv_l, phi_inv_a[:, -1:], rtol=0, atol=1e-12)
+    # grid_size = S is the full-resolution flow itself
+    for a, b in zip(integrate(cs, spatial_size=shape, grid_size=shape), (phi, phi_inv)):
+        assert torch.equal(a, b)
+
+
+def test_coarse_flow_bad_grid_names_the_argument():
+    shape = (32, 32)
+    cs = shoot_band(to_band(smooth_field(shape, 2.0), 15), METRIC, shape, num_steps=2)
+    with pytest.raises(ValueError, match="grid_size"):
+        integrate(cs, spatial_size=shape, grid_size=(16, 16, 16))
+    with pytest.raises(ValueError, match="grid_size"):
+        integrate(cs, spatial_size=shape, grid_size=(64, 32))
+    with pytest.raises(ValueError, match="more than the grid"):
+        integrate(cs, spatial_size=shape, grid_size=(8, 8))  # 15 modes do not fit 8 points

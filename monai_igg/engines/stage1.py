@@ -104,16 +104,22 @@ class Stage1Inferer:
         shooting_method: EPDiff scheme of the numerical path; ``"flash"`` runs every pass on the band
             (``band=True``).
         joint_registration: ``"numerical"`` or ``"latent"``, see :class:`Stage1Trainer`.
+        flow_downsample: the image term's flow on a grid this many times coarser (the network's ``forward``
+            argument; 2 makes a 128^3 step several times cheaper, ``benchmarks/large_3d.py``).
 
     Raises:
-        ValueError: an unknown ``joint_registration``.
+        ValueError: an unknown ``joint_registration``, a ``flow_downsample`` below 1.
     """
 
-    def __init__(self, shooting_method: str = "rk4", joint_registration: str = "numerical") -> None:
+    def __init__(self, shooting_method: str = "rk4", joint_registration: str = "numerical",
+                 flow_downsample: int = 1) -> None:
         if joint_registration not in ("numerical", "latent"):
             raise ValueError(f"joint_registration must be 'numerical' or 'latent', got {joint_registration!r}.")
+        if isinstance(flow_downsample, bool) or not isinstance(flow_downsample, int) or flow_downsample < 1:
+            raise ValueError(f"flow_downsample must be an integer >= 1, got {flow_downsample!r}.")
         self.shooting_method = shooting_method
         self.joint_registration = joint_registration
+        self.flow_downsample = flow_downsample
 
     def __call__(self, inputs: torch.Tensor, network: torch.nn.Module, target: torch.Tensor,
                  stage: str = "joint") -> dict:
@@ -124,15 +130,16 @@ class Stage1Inferer:
         """
         # FLASH keeps the whole pass on the decoder's band: full resolution only inside the flow
         kw = {"shooting_method": self.shooting_method, "band": self.shooting_method in BAND_METHODS}
+        flow = {"flow_downsample": self.flow_downsample}
         if stage == "autoencoder":
-            return network(inputs, target, path="numerical", deform="final", **kw)
+            return network(inputs, target, path="numerical", deform="final", **kw, **flow)
         if stage == "propagator":
             # no image term: skip the flow integration and warping; the numerical path is the target
             return network(inputs, target, path="both", deform=False, **kw)
         if self.joint_registration == "numerical":
-            return network(inputs, target, path="both", deform="final", **kw)
+            return network(inputs, target, path="both", deform="final", **kw, **flow)
         # the image term reads phi_1^-1 only: no forward map, one warp
-        return network(inputs, target, path="latent", band=kw["band"], deform="final")
+        return network(inputs, target, path="latent", band=kw["band"], deform="final", **flow)
 
 
 class _StagePrepareBatch:
@@ -192,7 +199,8 @@ class Stage1Trainer(SupervisedTrainer):
             propagator is trained by the geodesic term only) or ``"latent"`` (the learned path; it
             lets registration bend the learned path away from the geodesic).
         prepare_batch: ``(batch, device, non_blocking) -> (source, target)``; default :class:`PairPrepareBatch`.
-        inferer: default :class:`Stage1Inferer` (``shooting_method``, ``joint_registration``).
+        inferer: default :class:`Stage1Inferer` (``shooting_method``, ``joint_registration``, ``flow_downsample``).
+        flow_downsample: see :class:`Stage1Inferer` (used by the default inferer).
         identity_fraction: in stages with an image term, append ``ceil(identity_fraction * B)`` pairs ``(s, s)``
             of the batch's sources, whose optimum is ``v0 = 0``: without them ``E, D`` kept an offset (``|v0(s, s)|``
             about 3 voxels on the 64^2 quick cohort) that dominated the error of small changes.
@@ -223,6 +231,7 @@ class Stage1Trainer(SupervisedTrainer):
         inferer: Callable | None = None,
         identity_fraction: float = 0.0,
         grad_clip: float | None = None,
+        flow_downsample: int = 1,
         **kwargs: Any,
     ) -> None:
         if not isinstance(loss_function, Stage1Loss):
@@ -245,7 +254,8 @@ class Stage1Trainer(SupervisedTrainer):
             optimizer=optimizer,
             loss_function=_StageLoss(self, loss_function),
             prepare_batch=_StagePrepareBatch(self, prepare_batch if prepare_batch is not None else PairPrepareBatch()),
-            inferer=inferer if inferer is not None else Stage1Inferer(shooting_method, joint_registration),
+            inferer=inferer if inferer is not None else Stage1Inferer(
+                shooting_method, joint_registration, flow_downsample),
             decollate=False,
             **kwargs,
         )
@@ -339,6 +349,7 @@ def build_stage1_trainer(
     lr_schedule: str | None = None,
     lr_min_factor: float = 0.05,
     identity_fraction: float = 0.0,
+    flow_downsample: int = 1,
     data_range: float = 1.0,
     ssim_win_size: int = 7,
     log_every: int = 0,
@@ -380,6 +391,7 @@ def build_stage1_trainer(
         lr_schedule, lr_min_factor: ``None`` (constant learning rate) or ``"cosine_per_stage"``
             (:func:`cosine_per_stage_scheduler`, per iteration through MONAI's ``LrScheduleHandler``).
         identity_fraction: identity pairs ``(s, s)`` appended per batch; see :class:`Stage1Trainer`.
+        flow_downsample: the image term's flow on a coarser grid; see :class:`Stage1Inferer`.
         data_range, ssim_win_size: SSIM settings of the validation.
         log_every: iterations between log lines of the default ``StatsHandler`` (0: epoch summaries only).
         source_key, target_key: batch keys.
@@ -440,6 +452,7 @@ def build_stage1_trainer(
         prepare_batch=PairPrepareBatch(source_key, target_key),
         inferer=inferer,
         identity_fraction=identity_fraction,
+        flow_downsample=flow_downsample,
         grad_clip=grad_clip,
         train_handlers=handlers,
         accumulation_steps=accumulation_steps,

@@ -377,26 +377,55 @@ class NeurEPDiffAutoencoder(nn.Module):
         cs = shoot_band(c0, self.metric, size, num_steps=self.num_steps, derivative=FLASH_MODEL_DERIVATIVE)
         return cs if band else from_band(cs.flatten(0, 1), size).reshape(*cs.shape[:3], *size)
 
-    def flow(self, source: torch.Tensor, velocities: torch.Tensor, final_only: bool = False) -> dict[str, torch.Tensor]:
+    def flow(
+        self, source: torch.Tensor, velocities: torch.Tensor, final_only: bool = False, flow_downsample: int = 1
+    ) -> dict[str, torch.Tensor]:
         """Integrate velocities and deform the source at every time point.
 
         Args:
             source: ``(B, in_channels, *S)``.
             velocities: ``(B, T+1, D, *S)``, or band velocities ``(B, T+1, D, *modes)`` (complex).
-            final_only: only what an image term at ``t = 1`` needs: ``phi_inv`` and the last warped frame
-                (``warped`` ``(B, 1, in_channels, *S)``), no forward map: about half the cost of the flow.
+            final_only: only what an image term at ``t = 1`` needs: ``phi_1^-1`` (``phi_inv`` ``(B, 1, D, *S)``)
+                and the last warped frame (``warped`` ``(B, 1, in_channels, *S)``), no forward map: about half the
+                cost of the flow.
+            flow_downsample: integrate the flow on the grid ``S / flow_downsample`` and Fourier-interpolate the
+                displacements to ``S`` (:func:`~monai_igg.geodesic.integrate` ``grid_size``); the warp stays at
+                full resolution. The decoded velocities live on :meth:`band_modes`, so a grid that holds them
+                (``S / flow_downsample >= band_modes(S)`` per axis, e.g. 2 for the default decoder) loses little,
+                and the flow, the largest cost of a stage-1 step at 128^3, shrinks by ``flow_downsample^D``.
 
         Returns:
             dict with ``phi``, ``phi_inv`` (displacements ``(B, T+1, D, *S)``) and ``warped``
             (``source o phi_t^-1``, ``(B, T+1, in_channels, *S)``); no ``phi`` for ``final_only``.
         """
-        phi, phi_inv = integrate(velocities, spatial_size=tuple(source.shape[2:]), forward=not final_only)
+        size = tuple(source.shape[2:])
+        grid = self._flow_grid(size, flow_downsample)
+        phi, phi_inv = integrate(velocities, spatial_size=size, forward=not final_only, grid_size=grid,
+                                 last_only=final_only)
         if final_only:
             return {"phi_inv": phi_inv, "warped": warp(source.to(phi_inv.dtype), phi_inv[:, -1]).unsqueeze(1)}
         b, t = phi_inv.shape[:2]
         src = source.to(phi_inv.dtype).unsqueeze(1).expand(b, t, *source.shape[1:])
         warped = warp(src.reshape(b * t, *source.shape[1:]), phi_inv.reshape(b * t, *phi_inv.shape[2:]))
         return {"phi": phi, "phi_inv": phi_inv, "warped": warped.reshape(b, t, *source.shape[1:])}
+
+    def _flow_grid(self, size: tuple[int, ...], flow_downsample: int) -> tuple[int, ...] | None:
+        """The grid of the flow for ``flow_downsample`` (None: the image grid), checked against the band."""
+        if isinstance(flow_downsample, bool) or not isinstance(flow_downsample, int) or flow_downsample < 1:
+            raise ValueError(f"flow_downsample must be an integer >= 1, got {flow_downsample!r}.")
+        if flow_downsample == 1:
+            return None
+        if any(n % flow_downsample for n in size):
+            raise ValueError(f"flow_downsample={flow_downsample} must divide the image size {size}.")
+        grid = tuple(n // flow_downsample for n in size)
+        modes = self.band_modes(size)
+        if any(m > g for m, g in zip(modes, grid)):
+            raise ValueError(
+                f"flow_downsample={flow_downsample} gives the flow grid {grid}, smaller than the band {modes} of the "
+                f"decoded velocities for images {size}; use at most "
+                f"{min(n // m for n, m in zip(size, modes))}."
+            )
+        return grid
 
     def forward(
         self,
@@ -406,6 +435,7 @@ class NeurEPDiffAutoencoder(nn.Module):
         path: str = "latent",
         shooting_method: str = "rk4",
         band: bool = False,
+        flow_downsample: int = 1,
     ) -> dict[str, torch.Tensor]:
         """Encode, propagate, decode and (optionally) integrate and warp.
 
@@ -413,8 +443,8 @@ class NeurEPDiffAutoencoder(nn.Module):
             source: ``(B, in_channels, *S)`` template images.
             target: ``(B, in_channels, *S)`` target images.
             deform: also integrate the flow and warp the source (False: skip, for latent-only use; ``"final"``:
-                only ``phi_inv`` and the last warped frame, :meth:`flow` ``(final_only=True)``, what the stage-1
-                image term needs).
+                only ``phi_1^-1`` and the last warped frame, ``(B, 1, ...)`` each, :meth:`flow` ``(final_only=True)``,
+                what the stage-1 image term needs).
             path: ``"latent"`` (default): the learned path ``D(G^t(z0))``; ``"numerical"``: the EPDiff
                 geodesic shot from the decoded ``v0 = D(z0)`` with ``shooting_method`` and the same T,
                 differentiable, so encoder and decoder can be trained as amortised LDDMM before the
@@ -430,6 +460,7 @@ class NeurEPDiffAutoencoder(nn.Module):
                 ``"numerical_velocities"`` are then complex ``(B, T+1, D, *modes)``, full resolution is reached
                 only inside the flow, and the numerical path needs ``shooting_method="flash"``. The stage-1
                 losses accept band paths (Parseval); this is the cheap training pass of large 3D grids.
+            flow_downsample: integrate the flow on a grid this many times coarser, see :meth:`flow`.
 
         Returns:
             dict with keys
@@ -446,7 +477,8 @@ class NeurEPDiffAutoencoder(nn.Module):
               ``"numerical_phi"``, ``"numerical_phi_inv"``, ``"numerical_warped"`` of that path.
 
         Raises:
-            ValueError: see :meth:`encode`; unknown ``path``; ``band`` with a numerical path not shot by ``"flash"``.
+            ValueError: see :meth:`encode`; unknown ``path``; ``band`` with a numerical path not shot by ``"flash"``;
+                a ``flow_downsample`` that does not divide ``S`` or leaves a flow grid smaller than the band.
         """
         if path not in ("latent", "numerical", "both"):
             raise ValueError(f"path must be 'latent', 'numerical' or 'both', got {path!r}.")
@@ -458,6 +490,8 @@ class NeurEPDiffAutoencoder(nn.Module):
                 f"{BAND_METHODS}, got {shooting_method!r}."
             )
         size = tuple(source.shape[2:])
+        if deform:
+            self._flow_grid(size, flow_downsample)  # a bad value fails before the encoder runs
         z0 = self.encode(source, target)
         if path == "numerical":
             velocities = self._shoot(self.decode(z0, band=band, spatial_shape=size), size, shooting_method, band)
@@ -469,8 +503,9 @@ class NeurEPDiffAutoencoder(nn.Module):
             numerical = self._shoot(out["velocities"][:, 0], size, shooting_method, band)
             out["numerical_velocities"] = numerical
             if deform:
-                flow = self.flow(source, numerical, final_only=deform == "final")
+                flow = self.flow(source, numerical, final_only=deform == "final", flow_downsample=flow_downsample)
                 out.update({f"numerical_{k}": v for k, v in flow.items()})
         elif deform:
-            out.update(self.flow(source, out["velocities"], final_only=deform == "final"))
+            out.update(self.flow(source, out["velocities"], final_only=deform == "final",
+                                 flow_downsample=flow_downsample))
         return out
