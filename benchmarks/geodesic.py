@@ -16,6 +16,8 @@ speed-ups over full-resolution RK4 of the same ``v0`` in the same process, with 
     python benchmarks/geodesic.py --device cuda
     python benchmarks/geodesic.py --threads 1     # stable figures on a shared / loaded machine
     python benchmarks/geodesic.py --modes 16 32   # FLASH band sizes (modes per axis)
+    python benchmarks/geodesic.py --compile       # also euler / rk4 with the torch.compile'd coadjoint
+                                                  # (use_compiled_kernels), in the same process
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ def _rel(a, b):
     return float((a - b).norm() / b.norm())
 
 
-def _run_case(name, device_name, repeats, steps, threads, modes_list, queue):
+def _run_case(name, device_name, repeats, steps, threads, modes_list, queue, compiled=False):
     import torch
 
     if threads:
@@ -82,6 +84,17 @@ def _run_case(name, device_name, repeats, steps, threads, modes_list, queue):
             out[method] = {"shoot_ms": ms, "step_ms": ms / steps, "step_over_fft": ms / steps / out["fft_ms"]}
             if device.type == "cuda":
                 out[method]["peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
+        if compiled:
+            from monai_igg.geodesic import epdiff, use_compiled_kernels
+
+            for method in ("euler", "rk4"):
+                ref = shoot(v0, metric, num_steps=steps, method=method)  # eager
+                use_compiled_kernels(True)  # _timeit's warm-up call compiles
+                ms = _timeit(lambda m=method: shoot(v0, metric, num_steps=steps, method=m), device, repeats)
+                err = _rel(shoot(v0, metric, num_steps=steps, method=method), ref)
+                out[f"{method}_compiled"] = {"shoot_ms": ms, "step_ms": ms / steps, "step_over_fft": ms / steps /
+                                             out["fft_ms"], "error": err, "failed": epdiff._COMPILE["failed"]}
+                use_compiled_kernels(False)
         vs = shoot(v0, metric, num_steps=steps, method="rk4")
         out["flash"] = []
         for modes in modes_list:
@@ -122,6 +135,7 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch default)")
     parser.add_argument("--modes", nargs="+", type=int, default=[16, 32], help="FLASH modes per axis")
     parser.add_argument("--json", help="also write the results to this file")
+    parser.add_argument("--compile", action="store_true", help="also time euler / rk4 with use_compiled_kernels()")
     args = parser.parse_args(argv)
     ctx = mp.get_context("spawn")
     results = []
@@ -129,7 +143,7 @@ def main(argv=None):
         q = ctx.Queue()
         p = ctx.Process(
             target=_run_case,
-            args=(name, args.device, args.repeats, args.steps, args.threads, args.modes, q),
+            args=(name, args.device, args.repeats, args.steps, args.threads, args.modes, q, args.compile),
         )
         p.start()
         res = q.get()
@@ -145,6 +159,12 @@ def main(argv=None):
         for m in METHODS:
             r = res[m]
             print(f"  {m:<11}{r['shoot_ms']:>10.1f}{r['step_ms']:>10.2f}{r['step_over_fft']:>10.2f}")
+        for m in ("euler", "rk4"):
+            r = res.get(f"{m}_compiled")
+            if r is not None:
+                note = "compile failed: eager" if r["failed"] else f"x eager {res[m]['shoot_ms'] / r['shoot_ms']:.2f}"
+                print(f"  {m + ' (c)':<11}{r['shoot_ms']:>10.1f}{r['step_ms']:>10.2f}{r['step_over_fft']:>10.2f}"
+                      f"   {note}, rel. difference {r['error']:.1e}")
         print(f"  integrate {res['integrate_ms']:>11.1f} ms   per step / FFT {res['integrate_step_over_fft']:.2f}")
         print(
             f"  {'flash':<7}{'modes':>6}{'shoot ms':>10}{'step/FFT':>10}{'band step/FFT':>15}"

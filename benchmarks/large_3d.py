@@ -100,7 +100,7 @@ def run_stage1(size: int, variant: str) -> dict:
     inferer = Stage1Inferer(method, flow_downsample=flow_downsample)
     opt = torch.optim.AdamW(ae.parameters(), lr=1e-4)
     times = []
-    for _ in range(2):  # the first iteration also builds FFT plans and symbols
+    for _ in range(3):  # the first iteration also builds FFT plans and symbols; the best of the other two
         start = time.perf_counter()
         out = inferer(src, ae, tgt, stage="joint")
         terms = loss_fn.terms(out, tgt, stage="joint")
@@ -108,8 +108,8 @@ def run_stage1(size: int, variant: str) -> dict:
         terms["loss"].mean().backward()
         opt.step()
         times.append(time.perf_counter() - start)
-        loss = float(terms["loss"].mean())
-    out = {"time_s": times[-1], "loss": loss, "modes": list(ae.band_modes((size,) * 3))}
+        loss = float(terms["loss"].detach().mean())
+    out = {"time_s": min(times[1:]), "loss": loss, "modes": list(ae.band_modes((size,) * 3))}
     if flow_downsample > 1:
         out.update(flow_error(ae, src, v0, flow_downsample))
     return out

@@ -1,6 +1,7 @@
 """Properties of the geodesic core that would break if the mathematics were wrong."""
 
 import math
+import warnings
 
 import pytest
 import torch
@@ -257,3 +258,45 @@ def test_fourier_state_integrators_are_textbook_schemes_on_epdiff_rhs(shape):
 
     expected = -METRIC.velocity(coadjoint(v0, METRIC.momentum(v0)))
     assert torch.allclose(epdiff_rhs(v0, METRIC), expected, atol=1e-12 * float(expected.abs().max()))
+
+
+def test_compiled_coadjoint_is_the_eager_one_and_falls_back_loudly(monkeypatch):
+    from monai_igg.geodesic import coadjoint, epdiff, use_compiled_kernels
+
+    g = torch.Generator().manual_seed(7)
+    for shape in ((12, 10), (6, 7, 8)):
+        v, m = (torch.randn(2, len(shape), *shape, generator=g, dtype=torch.float64) for _ in "vm")
+        # the functional form that torch.compile fuses is the same arithmetic as the in-place eager kernel
+        torch.testing.assert_close(0.5 * epdiff._coadjoint_functional(v, m), coadjoint(v, m))
+    v0 = smooth_field((16, 16), 2.0)
+    ref = shoot(v0, METRIC, num_steps=4)
+    # a private switch for this test, so that the suite's own setting is untouched
+    monkeypatch.setattr(epdiff, "_COMPILE", {"enabled": False, "fn": None, "failed": False})
+    assert use_compiled_kernels(True) is False
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no C++ compiler")
+
+    monkeypatch.setattr(torch, "compile", broken)
+    # without a working compiler: one warning, then the eager values
+    with pytest.warns(RuntimeWarning, match="no C\\+\\+ compiler"):
+        out = shoot(v0, METRIC, num_steps=4)
+    assert torch.equal(out, ref)
+    assert epdiff._COMPILE["failed"]
+    assert use_compiled_kernels(False) is True
+
+
+@pytest.mark.slow
+def test_compiled_coadjoint_shoots_the_same_geodesic(monkeypatch):
+    from monai_igg.geodesic import epdiff
+
+    v0 = smooth_field((24, 20), 2.0, dtype=torch.float32)
+    ref = shoot(v0, METRIC, num_steps=4)
+    monkeypatch.setattr(epdiff, "_COMPILE", {"enabled": True, "fn": None, "failed": False})
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        out = shoot(v0, METRIC, num_steps=4)
+    if epdiff._COMPILE["failed"]:
+        pytest.skip(f"torch.compile does not run on this machine: {[str(w.message) for w in caught]}")
+    assert epdiff._COMPILE["fn"] is not None  # the compiled kernel ran
+    assert rel(out, ref) < 1e-5

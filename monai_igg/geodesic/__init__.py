@@ -16,6 +16,7 @@ from .epdiff import (
     energy_drift,
     epdiff_rhs,
     shoot,
+    use_compiled_kernels,
 )
 from .flash import band_energy, band_symbol, from_band, pad_band, shoot_band, to_band
 from .flow import integrate
@@ -32,6 +33,7 @@ __all__ = [
     "FluidMetric",
     "shoot",
     "epdiff_rhs",
+    "use_compiled_kernels",
     "coadjoint",
     "SHOOTING_METHODS",
     "FLASH_MODEL_DERIVATIVE",

@@ -23,6 +23,7 @@ float32 and returned in their own dtype.
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from collections.abc import Sequence
 
@@ -36,7 +37,7 @@ from .metric import FluidMetric
 
 __all__ = [
     "epdiff_rhs", "coadjoint", "shoot", "energy_drift", "SHOOTING_METHODS", "BAND_SHOOTING_METHODS",
-    "ENERGY_DRIFT_LIMIT", "FLASH_MODEL_DERIVATIVE",
+    "ENERGY_DRIFT_LIMIT", "FLASH_MODEL_DERIVATIVE", "use_compiled_kernels",
 ]
 
 # The full-resolution integrators; ``shoot`` also accepts the band-limited ones, which need ``modes``.
@@ -64,8 +65,72 @@ def coadjoint(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     return 0.5 * _coadjoint_doubled(v, m)
 
 
+# torch.compile of the coadjoint: opt-in (MONAI_IGG_COMPILE=1 or use_compiled_kernels()), because a compile costs
+# seconds per new shape and needs a C++ compiler on CPU; any failure falls back to the eager kernel, once, loudly.
+_COMPILE = {"enabled": os.environ.get("MONAI_IGG_COMPILE", "0") not in ("", "0"), "fn": None, "failed": False}
+
+
+def use_compiled_kernels(enabled: bool = True) -> bool:
+    """Fuse the full-resolution EPDiff coadjoint ``ad*_v m`` with ``torch.compile`` (the memory-bound part of a step).
+
+    The eager kernel makes about 50 passes over scalar fields per stage (each central difference, product and sum
+    is its own pass); the compiled one reads ``v`` and ``m`` and writes the result in a few fused loops. Values are
+    those of the eager kernel to float rounding. Each new shape / dtype / device compiles once (seconds); on CPU
+    inductor needs a C++ compiler. If compiling or running it fails, a warning says why and the eager kernel is used
+    from then on. Also enabled by the environment variable ``MONAI_IGG_COMPILE=1``. ``benchmarks/geodesic.py
+    --compile`` measures both in one process.
+
+    Args:
+        enabled: use the compiled kernel (True) or the eager one (False).
+
+    Returns:
+        the previous setting.
+    """
+    previous = _COMPILE["enabled"]
+    _COMPILE["enabled"] = bool(enabled)
+    _COMPILE["failed"] = False
+    return previous
+
+
+def _coadjoint_functional(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """``2 ad*_v m`` written without in-place ops or ``out=``, for ``torch.compile`` to fuse (same arithmetic)."""
+    dims = v.shape[1]
+    advection = None
+    div = None
+    transpose_term = []
+    for d in range(dims):
+        axis = 2 + d
+        dv_d = torch.roll(v, -1, axis) - torch.roll(v, 1, axis)
+        dm_d = torch.roll(m, -1, axis) - torch.roll(m, 1, axis)
+        t = dv_d[:, :1] * m[:, :1]
+        for j in range(1, dims):
+            t = t + dv_d[:, j : j + 1] * m[:, j : j + 1]
+        transpose_term.append(t)
+        advection = dm_d * v[:, d : d + 1] if advection is None else advection + dm_d * v[:, d : d + 1]
+        div = dv_d[:, d : d + 1] if div is None else div + dv_d[:, d : d + 1]
+    return advection + torch.cat(transpose_term, dim=1) + m * div
+
+
 def _coadjoint_doubled(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     """``2 ad*_v m``: every term holds one central difference, whose 1/2 the callers fold into ``K``."""
+    if _COMPILE["enabled"] and not _COMPILE["failed"] and min(v.shape[2:]) >= 3:
+        try:
+            if _COMPILE["fn"] is None:
+                _COMPILE["fn"] = torch.compile(_coadjoint_functional, dynamic=False, fullgraph=True)
+            return _COMPILE["fn"](v, m)
+        except Exception as e:  # inductor needs a compiler and a supported backend; never fail a geodesic for it
+            _COMPILE["failed"] = True
+            warnings.warn(
+                f"use_compiled_kernels: torch.compile of the EPDiff coadjoint failed ({type(e).__name__}: {e}); "
+                "using the eager kernel.",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+    return _coadjoint_eager(v, m)
+
+
+def _coadjoint_eager(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """:func:`_coadjoint_doubled` in eager PyTorch."""
     dims = v.shape[1]
     transpose_term = []  # [(Dv)^T m]_d = sum_j d_d v_j m_j
     advection = None  # [(Dm) v]_i = sum_d d_d m_i v_d
