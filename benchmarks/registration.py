@@ -8,12 +8,13 @@ Pairs:
   transform with random control-point displacements (a user's real pair; its displacement field is the
   ground truth of ``phi_1^-1``).
 
-Three registrations of each pair, in this process, one thread each (``torch.set_num_threads(1)``,
+Four registrations of each pair, in this process, one thread each (``torch.set_num_threads(1)``,
 ``ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS=1``): ``register`` with its defaults, ``register`` with the
 previous defaults (Adam, 150 iterations, 10 RK4 steps, one level, every mode: the baseline, printed as
-ratios), and ANTs SyN with its defaults (timed: ``ants.registration`` alone). Printed: wall time,
-residual ``||warped - target|| / ||source - target||``, min DetJac, folded fraction, and for monai_igg
-the mean error of ``phi_1^-1`` against the ground truth (voxels).
+ratios), ``register(method="flash")`` (trial geodesics on the unknown's band; its time and its ``phi_1^-1``
+against the default's are printed), and ANTs SyN with its defaults (timed: ``ants.registration`` alone).
+Printed: wall time, residual ``||warped - target|| / ||source - target||``, min DetJac, folded fraction, and for
+monai_igg the mean error of ``phi_1^-1`` against the ground truth (voxels).
 
     python benchmarks/registration.py                    # 2D demo pairs and the B-spline pair
     python benchmarks/registration.py --cases 3d64       # one case
@@ -80,19 +81,20 @@ def demo(dims, size, displacement):
     return src, tgt, pair["phi_inv"][-1][None].float()
 
 
-def run_monai(src, tgt, phi_inv_true, old: bool):
+def run_monai(src, tgt, phi_inv_true, old: bool, method: str = "rk4"):
     from monai_igg.geodesic import FluidMetric, register
 
     if old:
         kwargs = {"metric": FluidMetric(), "num_steps": 10, "max_iter": 150, "optimizer": "adam", "lr": 0.05,
                   "levels": 1, "modes": max(src.shape[2:]), "tol": 1e-6, "fold_retries": 0, "checkpoint": False}
     else:
-        kwargs = {}
+        kwargs = {"method": method}
     t0 = time.perf_counter()
     res = register(src, tgt, sigma=SIGMA, **kwargs)
     wall = time.perf_counter() - t0
     err = (res.phi_inv[:, -1] - phi_inv_true).norm(dim=1)
     return {
+        "phi_inv": res.phi_inv[:, -1],
         "time": wall,
         "residual": float((res.warped - tgt).norm() / (src - tgt).norm()),
         "detjac_min": float(res.detjac.min()),
@@ -203,6 +205,11 @@ def main(argv=None):
             _row(label, "new", new, old)
             if old:
                 _row(label, "old", old)
+            flash = run_monai(src, tgt, phi_inv, old=False, method="flash")
+            _row(label, "new flash", flash)
+            print(f"{'':<14} flash / rk4 (new): time x{flash['time'] / new['time']:.2f}, phi^-1 difference "
+                  f"{float((flash['phi_inv'] - new['phi_inv']).norm() / new['phi_inv'].norm()):.2%} of rk4's "
+                  "displacement", flush=True)
             ants_res = run_ants(src, tgt)
             if ants_res:
                 _row(label, "ANTs SyN", ants_res)

@@ -100,7 +100,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     reg.add_argument("--courant", type=_positive_float, default=0.5, help="voxels per time step of the CFL rule")
     reg.add_argument("--max-steps", type=_positive_int, default=64, help="most time steps of the CFL rule")
-    reg.add_argument("--method", default="rk4", choices=["euler", "rk4", "lagrangian"], help="shooting method")
+    reg.add_argument(
+        "--method", default="rk4", choices=["euler", "rk4", "lagrangian", "flash"],
+        help="shooting method (flash: trial geodesics on the unknown's Fourier band, faster on large grids)",
+    )
     reg.add_argument(
         "--optimizer", default=None, choices=["lbfgs", "adam"],
         help="optimiser on the whitened v0 (default lbfgs; adam when --lr is given)",

@@ -185,6 +185,7 @@ def test_checkpointed_gradient_matches_plain(shape):
         ({"fold_retries": -1}, "fold_retries"),
         ({"checkpoint": 0.5}, "checkpoint"),
         ({"checkpoint": True, "method": "lagrangian"}, "checkpoint"),
+        ({"checkpoint": True, "method": "flash"}, "checkpoint"),
         ({"num_steps": 0}, "num_steps"),
         ({"tol": 0.0}, "tol"),
         ({"max_iter": 0}, "max_iter"),
@@ -218,3 +219,32 @@ def test_real_bspline_pair_registers_without_folding():
     assert int((res.detjac <= 0).sum()) == 0
     # measured 0.110 (ANTs SyN with its defaults: 0.179 on the same pair)
     assert _residual(res, src, tgt) < 0.15
+
+
+def test_flash_energy_is_the_rk4_energy_of_a_band_limited_v0():
+    from monai_igg.geodesic import from_band, to_band
+
+    src, tgt, v = _pair((64, 64), 3.0, seed=2)
+    v = from_band(to_band(v.double(), 21), (64, 64))  # a v0 in the band (21, 21)
+    src, tgt = src.double(), tgt.double()
+    ref = registration_energy(v, src, tgt, METRIC, 0.02, 8, "rk4")
+    band = registration_energy(v, src, tgt, METRIC, 0.02, 8, "flash", modes=(21, 21))
+    # the band model is the full-resolution one restricted to the band; the flow runs on 42^2
+    torch.testing.assert_close(band[1], ref[1])  # the same prior
+    unregistered = float((src - tgt).square().sum())
+    assert float(ref[2]) < 0.01 * unregistered  # v0 explains the pair: the comparison is not trivial
+    # the image terms agree to 1e-3 of the pair's unregistered mismatch (measured: 5e-5)
+    assert abs(float(band[2] - ref[2])) < 1e-3 * unregistered
+    with pytest.raises(ValueError, match="modes"):
+        registration_energy(v, src, tgt, METRIC, 0.02, 8, "flash")
+
+
+def test_flash_register_recovers_the_geodesic_like_rk4():
+    src, tgt, v_true = _pair((64, 64), 3.0, seed=1)
+    ref = register(src, tgt, METRIC, sigma=0.005)
+    res = register(src, tgt, METRIC, sigma=0.005, method="flash")
+    assert _residual(res, src, tgt) < 0.1 and float(res.detjac.min()) > 0
+    assert float((res.v0 - v_true).norm() / v_true.norm()) < 0.3
+    # the same solution within a few percent of the displacement
+    diff = float((res.phi_inv[:, -1] - ref.phi_inv[:, -1]).norm() / ref.phi_inv[:, -1].norm())
+    assert diff < 0.05, diff

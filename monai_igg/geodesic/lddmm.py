@@ -22,7 +22,11 @@ scaled (the Sobolev-gradient trick); on top of it, by default:
   when the metric was chosen by the rule, a 4x wider ``alpha``, at most ``fold_retries`` times; what was
   done is listed in ``RegistrationResult.retries``;
 - large grids (>= 2^20 voxels) are shot under activation checkpointing, so autograd keeps a few fields
-  per block of time steps instead of every intermediate of every step.
+  per block of time steps instead of every intermediate of every step;
+- ``method="flash"``: the unknown is band-limited already, so each trial geodesic is shot on its band
+  (:func:`~monai_igg.geodesic.flash.shoot_band`, the full-resolution model restricted to the band) and its
+  flow integrated on the smallest grid that holds the band twice over; only the warp runs at full resolution.
+  The result (velocities, maps, DetJac) is still shot and integrated at full resolution from the final ``v0``.
 
 Adam (``optimizer="adam"``, the previous default, or whenever ``lr`` is given) stays available. A too
 large ``lr`` or a too small ``sigma`` can make it diverge: the optimisation stops at the first non-finite
@@ -44,7 +48,8 @@ from torch.utils.checkpoint import checkpoint as _checkpoint
 
 from ._checks import EnergyDriftWarning, NonFiniteError, check_finite, check_image, check_positive, compute_dtype
 from .differential import jacobian_determinant
-from .epdiff import SHOOTING_METHODS, _max_norm, shoot
+from .epdiff import BAND_SHOOTING_METHODS, FLASH_MODEL_DERIVATIVE, SHOOTING_METHODS, _max_norm, shoot
+from .flash import shoot_band, to_band
 from .flow import integrate
 from .interpolation import compose, warp
 from .metric import FluidMetric
@@ -149,6 +154,7 @@ def registration_energy(
     num_steps: int,
     method: str,
     checkpoint: int = 0,
+    modes: Sequence[int] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-pair terms of the LDDMM energy.
 
@@ -158,14 +164,23 @@ def registration_energy(
         metric: the :class:`FluidMetric`.
         sigma: noise level of the image term.
         num_steps: time steps T.
-        method: shooting method (``"euler"`` or ``"rk4"`` when checkpointed).
+        method: shooting method (``"euler"`` or ``"rk4"`` when checkpointed; ``"flash"``: on the band ``modes``,
+            which must hold ``v0``, with the flow on the grid :func:`flow_grid` and the warp at full resolution).
         checkpoint: 0 shoots in one graph; ``k >= 1`` recomputes the geodesic in blocks of ``k`` steps
             during the backward pass (memory of a few fields per block instead of every intermediate).
+        modes: the band of ``v0`` for ``method="flash"`` (one int per axis).
 
     Returns:
         ``(total, prior, image_error)``, each ``(B,)``: ``total = prior + image_error / sigma^2``.
     """
-    if checkpoint:
+    if method in BAND_SHOOTING_METHODS:
+        if modes is None:
+            raise ValueError(f"`modes` (the band of v0) is required for method={method!r}.")
+        size = tuple(v0.shape[2:])
+        cs = shoot_band(to_band(v0, modes), metric, size, num_steps=num_steps, derivative=FLASH_MODEL_DERIVATIVE)
+        u_inv = integrate(cs, spatial_size=size, forward=False, grid_size=flow_grid(modes, size), last_only=True)[1]
+        u_inv = u_inv[:, -1]
+    elif checkpoint:
         u_inv = _final_inverse_checkpointed(v0, metric, num_steps, method, int(checkpoint))
     else:
         u_inv = integrate(shoot(v0, metric, num_steps=num_steps, method=method))[1][:, -1]
@@ -173,6 +188,17 @@ def registration_energy(
     image_error = (warped - target).square().flatten(1).sum(1)
     prior = metric.energy(v0)
     return prior + image_error / sigma**2, prior, image_error
+
+
+def flow_grid(modes: Sequence[int], spatial_shape: Sequence[int]) -> tuple[int, ...]:
+    """The grid on which ``method="flash"`` integrates a band's flow: twice the modes per axis (even, so that the
+    band stays below its Nyquist frequency), at most the image grid."""
+    return tuple(min(int(n), 2 * int(m)) for m, n in zip(modes, spatial_shape))
+
+
+def _band_of(band_modes: tuple, shape: tuple) -> tuple[int, ...]:
+    """The modes of a level's unknown as a FLASH band: an even full axis drops its unpaired Nyquist bin."""
+    return tuple(n - 1 if m == n and n % 2 == 0 and n > 1 else m for m, n in zip(band_modes, shape))
 
 
 def register(
@@ -208,7 +234,8 @@ def register(
             clamped to ``[4, max_steps]``, evaluated for every trial ``v0``.
         sigma: noise level of the image term (intensity units); smaller trusts the images more.
         max_iter: optimiser iterations per level; None: 100 for L-BFGS, 150 for Adam.
-        method: shooting method, see :func:`shoot`.
+        method: shooting method, see :func:`shoot`; ``"flash"`` shoots the trial geodesics on the unknown's band
+            (see the module docstring), which makes an iteration's cost follow the band, not the grid.
         lr: Adam learning rate on the whitened unknown ``w = L^(1/2) v0``; giving it selects Adam when
             ``optimizer`` is None. None: 0.05.
         v0_init: optional finite initial ``v0`` ``(B, D, *S)``.
@@ -269,8 +296,8 @@ def register(
     check_positive(lr, "lr")
     tol = (1e-4 if optimizer == "lbfgs" else 1e-6) if tol is None else tol
     check_positive(tol, "tol")
-    if method not in SHOOTING_METHODS:
-        raise ValueError(f"`method` must be one of {SHOOTING_METHODS}, got {method!r}.")
+    if method not in SHOOTING_METHODS + BAND_SHOOTING_METHODS:
+        raise ValueError(f"`method` must be one of {SHOOTING_METHODS + BAND_SHOOTING_METHODS}, got {method!r}.")
     if num_steps is not None and (isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1):
         raise ValueError(f"`num_steps` must be None or an integer >= 1, got {num_steps!r}.")
     check_positive(courant, "courant")
@@ -287,15 +314,19 @@ def register(
         raise ValueError(f"`levels`={levels} halves the grid {spatial} below one voxel.")
     requested_modes = check_modes(modes, spatial)
     if checkpoint is None:
-        checkpoint = math.prod(spatial) >= CHECKPOINT_VOXELS and method != "lagrangian"
+        # a band geodesic's graph is small: nothing to checkpoint
+        checkpoint = math.prod(spatial) >= CHECKPOINT_VOXELS and method in ("euler", "rk4")
     if isinstance(checkpoint, bool):
         block = -1 if checkpoint else 0  # -1: chosen from T below
     elif isinstance(checkpoint, int) and checkpoint >= 1:
         block = checkpoint
     else:
         raise ValueError(f"`checkpoint` must be None, a bool or an integer >= 1, got {checkpoint!r}.")
-    if block and method == "lagrangian":
-        raise ValueError("`checkpoint` needs method 'euler' or 'rk4': the 'lagrangian' steps do not split into blocks.")
+    if block and method not in ("euler", "rk4"):
+        raise ValueError(
+            f"`checkpoint` needs method 'euler' or 'rk4', got {method!r}: the 'lagrangian' steps do not split into "
+            "blocks, and a 'flash' geodesic lives on its small band."
+        )
 
     out_dtype = source.dtype if source.is_floating_point() else torch.float32
     dtype = compute_dtype(out_dtype)
@@ -365,6 +396,7 @@ def register(
     def optimise(v_start: torch.Tensor, lvl_metric: FluidMetric, shape: tuple, src, tgt, cfl: float):
         """One level: returns (v0, trace, modes)."""
         band = BandLimited(shape, level_modes(requested_modes, lvl_metric, shape))
+        flash_modes = _band_of(band.modes, shape) if method in BAND_SHOOTING_METHODS else None
         x = band.to_band(lvl_metric.apply(v_start, 0.5)).detach().clone().requires_grad_(True)
         # Trial points beyond what the integrator resolves are rejected before integrating them.
         cap = cfl * max_steps if num_steps is None else STABLE_DISPLACEMENT_PER_STEP[method] * num_steps
@@ -379,7 +411,8 @@ def register(
             state["num_steps"] = steps
             with warnings.catch_warnings():  # intermediate iterates may drift; only the result warns
                 warnings.simplefilter("ignore", EnergyDriftWarning)
-                total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps, method, block_for(steps))
+                total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps, method, block_for(steps),
+                                                  modes=flash_modes)
             return total.sum()
 
         try:
@@ -428,7 +461,8 @@ def register(
             converged = record(trace)
             if shape != spatial:
                 with torch.no_grad():
-                    total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps_for(v, cfl), method)
+                    total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps_for(v, cfl), method,
+                                                      modes=_band_of(modes_used, shape))
                 history.append(float(total.sum()))
         v0 = v
 
@@ -436,7 +470,8 @@ def register(
         steps = steps_for(v0, cfl)
         with torch.no_grad():
             try:
-                vs = shoot(v0, lvl_metric, num_steps=steps, method=method)
+                band = {"modes": _band_of(modes_used, spatial)} if method in BAND_SHOOTING_METHODS else {}
+                vs = shoot(v0, lvl_metric, num_steps=steps, method=method, **band)
             except NonFiniteError as err:
                 state["v_max"] = _max_norm(v0)
                 raise diverged(Diverged(len(history), "geodesic"), str(steps)) from err

@@ -51,7 +51,7 @@ REFERENCE_SIZE = 64
 # Largest displacement per step that each integrator survives on smooth fields (used to bound the trial
 # steps of the line search when the step count is fixed): RK4 is stable up to |lambda dt| = 2.83 on the
 # imaginary axis; forward Euler is never stable there, only the metric's damping keeps it finite.
-STABLE_DISPLACEMENT_PER_STEP = {"rk4": 2.0, "lagrangian": 2.0, "euler": 0.5}
+STABLE_DISPLACEMENT_PER_STEP = {"rk4": 2.0, "lagrangian": 2.0, "euler": 0.5, "flash": 2.0}
 
 
 def _max_speed(v: torch.Tensor) -> float:
