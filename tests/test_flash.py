@@ -231,6 +231,9 @@ def test_flow_on_a_coarser_grid_converges_to_the_full_resolution_flow(shape, mod
         assert phi_l.shape[1] == 1 and phi_inv_l.shape[1] == 1
         torch.testing.assert_close(phi_l, phi_a[:, -1:], rtol=0, atol=1e-12)
         torch.testing.assert_close(phi_inv_l, phi_inv_a[:, -1:], rtol=0, atol=1e-12)
+    # an empty batch gives empty maps of the image grid
+    empty = integrate(cs[:0], spatial_size=shape, grid_size=grid)
+    assert empty[0].shape == (0, *phi.shape[1:]) and empty[1].shape == (0, *phi_inv.shape[1:])
     # grid_size = S is the full-resolution flow itself
     for a, b in zip(integrate(cs, spatial_size=shape, grid_size=shape), (phi, phi_inv)):
         assert torch.equal(a, b)

@@ -123,6 +123,8 @@ def _to_image_grid(u: torch.Tensor, size: tuple[int, ...], scale: torch.Tensor) 
     Fourier series is exact for all it holds below ``G``'s Nyquist frequency; index 0 stays exactly zero.
     """
     b, t = u.shape[:2]
+    if u.numel() == 0:  # the FFT backends reject empty batches
+        return u.new_zeros((b, t, u.shape[2], *size))
     up = fourier_upsample(u.flatten(0, 1), size) / scale
     return up.reshape(b, t, *up.shape[1:])
 
