@@ -300,3 +300,9 @@ def test_compiled_coadjoint_shoots_the_same_geodesic(monkeypatch):
         pytest.skip(f"torch.compile does not run on this machine: {[str(w.message) for w in caught]}")
     assert epdiff._COMPILE["fn"] is not None  # the compiled kernel ran
     assert rel(out, ref) < 1e-5
+    # and its backward: the gradient of the compiled geodesic is the eager one (float64: rounding only)
+    v = smooth_field((16, 16), 2.0).requires_grad_(True)
+    grad = torch.autograd.grad(shoot(v, METRIC, num_steps=4)[:, -1].square().sum(), v)[0]
+    monkeypatch.setattr(epdiff, "_COMPILE", {"enabled": False, "fn": None, "failed": False})
+    ref_grad = torch.autograd.grad(shoot(v, METRIC, num_steps=4)[:, -1].square().sum(), v)[0]
+    assert rel(grad, ref_grad) < 1e-10
