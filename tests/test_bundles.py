@@ -8,6 +8,7 @@ every config file of a bundle.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import subprocess
@@ -18,6 +19,7 @@ import nibabel as nib
 import numpy as np
 import pytest
 import torch
+from ignite.engine import Events
 from monai.bundle import ConfigParser, ConfigWorkflow
 from monai.bundle.config_item import ConfigComponent, ConfigExpression
 from PIL import Image
@@ -752,3 +754,24 @@ def test_inference_inputs_parse_the_instruction_and_flags_win(tmp_path):
     assert off["covariates"] == {}
     with pytest.raises(ValueError, match=r"unknown covariate override.*interval_hours.*'brain'"):
         glue.inference_items(template=tpl, instruction=text, overrides={"interval_hours": 5})
+
+
+def test_3d_bundle_trains_stage1_on_the_band_with_a_coarse_flow(tmp_path, shared_data):
+    """The large-grid settings of docs/performance.md, set on the command line's keys, reach the stage-1 trainer
+    and train (one schedule of the tiny 3D overlay)."""
+    bundle = "igg_brain_mri_3d"
+    tiny = _tiny(bundle)
+    tiny["autoencoder_training"] = dict(tiny["autoencoder_training"], shooting_method="flash", flow_downsample=2)
+    wf = _workflow(
+        bundle,
+        _configs(bundle, "train.json") + [_overlay(tmp_path / "tiny.json", tiny)],
+        "train",
+        output_dir=str(tmp_path / "out"),
+        simulation_dir=str(shared_data / bundle),
+    )
+    trainer = wf.trainer
+    assert trainer.inferer.shooting_method == "flash" and trainer.inferer.flow_downsample == 2
+    losses = []
+    trainer.add_event_handler(Events.ITERATION_COMPLETED, lambda e: losses.append(float(e.state.output[0]["loss"])))
+    trainer.run()
+    assert trainer.state.epoch == trainer.state.max_epochs and losses and all(math.isfinite(x) for x in losses)
