@@ -185,7 +185,6 @@ def test_checkpointed_gradient_matches_plain(shape):
         ({"fold_retries": -1}, "fold_retries"),
         ({"checkpoint": 0.5}, "checkpoint"),
         ({"checkpoint": True, "method": "lagrangian"}, "checkpoint"),
-        ({"checkpoint": True, "method": "flash"}, "checkpoint"),
         ({"num_steps": 0}, "num_steps"),
         ({"tol": 0.0}, "tol"),
         ({"max_iter": 0}, "max_iter"),
@@ -240,9 +239,15 @@ def test_flash_energy_is_the_rk4_energy_of_a_band_limited_v0():
 
 
 def test_flash_register_recovers_the_geodesic_like_rk4():
+    from monai_igg.geodesic.lddmm import _shoots_on_band
+
     src, tgt, v_true = _pair((64, 64), 3.0, seed=1)
-    ref = register(src, tgt, METRIC, sigma=0.005)
-    res = register(src, tgt, METRIC, sigma=0.005, method="flash")
+    # 21 modes: the band's padded grid is a quarter of 64^2, so the fine level is shot on the band
+    ref = register(src, tgt, METRIC, sigma=0.005, modes=21)
+    res = register(src, tgt, METRIC, sigma=0.005, method="flash", modes=21)
+    assert _shoots_on_band("flash", res.modes, (64, 64))
+    # where the band is most of the grid, "flash" shoots at full resolution: the same result as rk4
+    assert not _shoots_on_band("flash", (63, 63), (64, 64)) and not _shoots_on_band("rk4", (5, 5), (64, 64))
     assert _residual(res, src, tgt) < 0.1 and float(res.detjac.min()) > 0
     assert float((res.v0 - v_true).norm() / v_true.norm()) < 0.3
     # the same solution within a few percent of the displacement

@@ -62,6 +62,11 @@ def _fft_size(n: int) -> int:
         m += 1
 
 
+def _band_padding(modes: Sequence[int]) -> tuple[int, ...]:
+    """The zero-padded grid on which a band's products are formed: >= 3K + 1 points per axis, no aliasing."""
+    return tuple(_fft_size(max(3 * ((int(m) - 1) // 2) + 1, int(m))) for m in modes)
+
+
 def band_modes(modes: int | Sequence[int], spatial_shape: Sequence[int]) -> tuple[int, ...]:
     """Validate ``modes`` against the grid ``spatial_shape`` and expand it to one entry per axis.
 
@@ -316,7 +321,7 @@ class _BandOperators:
         # i * symbol of d/dx_d, (D, *modes), broadcast against (B, 1, D, *modes) spectra
         self.grad = torch.stack([1j * g.expand(modes) for g in grads]).to(device=device, dtype=cdtype)
         # 3K + 1 points per axis: products of two fields with |k| <= K alias only outside the band
-        self.pad = tuple(_fft_size(max(3 * ((m - 1) // 2) + 1, m)) for m in modes)
+        self.pad = _band_padding(modes)
 
     @classmethod
     def get(cls, metric, modes, size, derivative, device, dtype) -> _BandOperators:

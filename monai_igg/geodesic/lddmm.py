@@ -26,7 +26,9 @@ scaled (the Sobolev-gradient trick); on top of it, by default:
 - ``method="flash"``: the unknown is band-limited already, so each trial geodesic is shot on its band
   (:func:`~monai_igg.geodesic.flash.shoot_band`, the full-resolution model restricted to the band) and its
   flow integrated on the smallest grid that holds the band twice over; only the warp runs at full resolution.
-  The result (velocities, maps, DetJac) is still shot and integrated at full resolution from the final ``v0``.
+  A level whose zero-padded band exceeds :data:`BAND_GRID_FRACTION` of its grid is shot by full-resolution
+  RK4 instead, where the band would cost more. The result (velocities, maps, DetJac) is shot and integrated at
+  full resolution from the final ``v0``.
 
 Adam (``optimizer="adam"``, the previous default, or whenever ``lr`` is given) stays available. A too
 large ``lr`` or a too small ``sigma`` can make it diverge: the optimisation stops at the first non-finite
@@ -49,7 +51,7 @@ from torch.utils.checkpoint import checkpoint as _checkpoint
 from ._checks import EnergyDriftWarning, NonFiniteError, check_finite, check_image, check_positive, compute_dtype
 from .differential import jacobian_determinant
 from .epdiff import BAND_SHOOTING_METHODS, FLASH_MODEL_DERIVATIVE, SHOOTING_METHODS, _max_norm, shoot
-from .flash import shoot_band, to_band
+from .flash import _band_padding, shoot_band, to_band
 from .flow import integrate
 from .interpolation import compose, warp
 from .metric import FluidMetric
@@ -201,6 +203,19 @@ def _band_of(band_modes: tuple, shape: tuple) -> tuple[int, ...]:
     return tuple(n - 1 if m == n and n % 2 == 0 and n > 1 else m for m, n in zip(band_modes, shape))
 
 
+#: a band step transforms 2D + 2D^2 fields on its zero-padded grid where a full-resolution step transforms 2D on
+#: the image grid, so the band pays only on a much smaller grid: measured, 2x faster at a padded / image ratio of
+#: 0.11 (257 x 221), 1.6x slower at 0.49 (128^2), 7.5x slower at 3.4 (64^3, every mode kept)
+BAND_GRID_FRACTION = 0.25
+
+
+def _shoots_on_band(method: str, modes: tuple, shape: tuple) -> bool:
+    """Whether ``method="flash"`` shoots a level on its band (its padded grid is small enough) or at full resolution."""
+    if method not in BAND_SHOOTING_METHODS:
+        return False
+    return math.prod(_band_padding(modes)) <= BAND_GRID_FRACTION * math.prod(shape)
+
+
 def register(
     source: torch.Tensor,
     target: torch.Tensor,
@@ -315,18 +330,17 @@ def register(
     requested_modes = check_modes(modes, spatial)
     if checkpoint is None:
         # a band geodesic's graph is small: nothing to checkpoint
-        checkpoint = math.prod(spatial) >= CHECKPOINT_VOXELS and method in ("euler", "rk4")
+        # a band level's graph is small; "flash" checkpoints the levels it shoots at full resolution
+        checkpoint = math.prod(spatial) >= CHECKPOINT_VOXELS and method != "lagrangian"
     if isinstance(checkpoint, bool):
         block = -1 if checkpoint else 0  # -1: chosen from T below
     elif isinstance(checkpoint, int) and checkpoint >= 1:
         block = checkpoint
     else:
         raise ValueError(f"`checkpoint` must be None, a bool or an integer >= 1, got {checkpoint!r}.")
-    if block and method not in ("euler", "rk4"):
-        raise ValueError(
-            f"`checkpoint` needs method 'euler' or 'rk4', got {method!r}: the 'lagrangian' steps do not split into "
-            "blocks, and a 'flash' geodesic lives on its small band."
-        )
+    if block and method == "lagrangian":
+        raise ValueError("`checkpoint` needs method 'euler', 'rk4' or 'flash': the 'lagrangian' steps do not split "
+                         "into blocks.")
 
     out_dtype = source.dtype if source.is_floating_point() else torch.float32
     dtype = compute_dtype(out_dtype)
@@ -396,7 +410,10 @@ def register(
     def optimise(v_start: torch.Tensor, lvl_metric: FluidMetric, shape: tuple, src, tgt, cfl: float):
         """One level: returns (v0, trace, modes)."""
         band = BandLimited(shape, level_modes(requested_modes, lvl_metric, shape))
-        flash_modes = _band_of(band.modes, shape) if method in BAND_SHOOTING_METHODS else None
+        flash_modes = _band_of(band.modes, shape)
+        # "flash" where the band pays, full-resolution RK4 (the same model) where it does not
+        lvl_method = method if method not in BAND_SHOOTING_METHODS else (
+            method if _shoots_on_band(method, flash_modes, shape) else "rk4")
         x = band.to_band(lvl_metric.apply(v_start, 0.5)).detach().clone().requires_grad_(True)
         # Trial points beyond what the integrator resolves are rejected before integrating them.
         cap = cfl * max_steps if num_steps is None else STABLE_DISPLACEMENT_PER_STEP[method] * num_steps
@@ -411,8 +428,8 @@ def register(
             state["num_steps"] = steps
             with warnings.catch_warnings():  # intermediate iterates may drift; only the result warns
                 warnings.simplefilter("ignore", EnergyDriftWarning)
-                total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps, method, block_for(steps),
-                                                  modes=flash_modes)
+                total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps, lvl_method,
+                                                  block_for(steps), modes=flash_modes)
             return total.sum()
 
         try:
@@ -461,8 +478,11 @@ def register(
             converged = record(trace)
             if shape != spatial:
                 with torch.no_grad():
-                    total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps_for(v, cfl), method,
-                                                      modes=_band_of(modes_used, shape))
+                    lvl_modes = _band_of(modes_used, shape)
+                    total, _, _ = registration_energy(
+                        v, src, tgt, lvl_metric, sigma, steps_for(v, cfl),
+                        method if _shoots_on_band(method, lvl_modes, shape) or method not in BAND_SHOOTING_METHODS
+                        else "rk4", modes=lvl_modes)
                 history.append(float(total.sum()))
         v0 = v
 
@@ -470,8 +490,10 @@ def register(
         steps = steps_for(v0, cfl)
         with torch.no_grad():
             try:
-                band = {"modes": _band_of(modes_used, spatial)} if method in BAND_SHOOTING_METHODS else {}
-                vs = shoot(v0, lvl_metric, num_steps=steps, method=method, **band)
+                modes = _band_of(modes_used, spatial)
+                on_band = _shoots_on_band(method, modes, spatial)
+                vs = shoot(v0, lvl_metric, num_steps=steps, method=method if on_band or method not in
+                           BAND_SHOOTING_METHODS else "rk4", **({"modes": modes} if on_band else {}))
             except NonFiniteError as err:
                 state["v_max"] = _max_norm(v0)
                 raise diverged(Diverged(len(history), "geodesic"), str(steps)) from err
