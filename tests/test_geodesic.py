@@ -1,6 +1,7 @@
 """Properties of the geodesic core that would break if the mathematics were wrong."""
 
 import math
+import shutil
 import warnings
 
 import pytest
@@ -287,6 +288,10 @@ def test_compiled_coadjoint_is_the_eager_one_and_falls_back_loudly(monkeypatch):
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(
+    not any(shutil.which(c) for c in ("c++", "g++", "clang++")),
+    reason="torch.compile on CPU needs a C++ compiler (the fallback test covers machines without one)",
+)
 def test_compiled_coadjoint_shoots_the_same_geodesic(monkeypatch):
     from monai_igg.geodesic import epdiff
 
@@ -296,8 +301,8 @@ def test_compiled_coadjoint_shoots_the_same_geodesic(monkeypatch):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         out = shoot(v0, METRIC, num_steps=4)
-    if epdiff._COMPILE["failed"]:
-        pytest.skip(f"torch.compile does not run on this machine: {[str(w.message) for w in caught]}")
+    # with a compiler present, compiling must work: a silent fallback here would be a regression
+    assert not epdiff._COMPILE["failed"], [str(w.message) for w in caught]
     assert epdiff._COMPILE["fn"] is not None  # the compiled kernel ran
     assert rel(out, ref) < 1e-5
     # and its backward: the gradient of the compiled geodesic is the eager one (float64: rounding only)

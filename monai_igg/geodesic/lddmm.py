@@ -216,6 +216,13 @@ def _shoots_on_band(method: str, modes: tuple, shape: tuple) -> bool:
     return math.prod(_band_padding(modes)) <= BAND_GRID_FRACTION * math.prod(shape)
 
 
+def _level_method(method: str, modes: tuple, shape: tuple) -> str:
+    """The shooting method of one level: ``"flash"`` becomes full-resolution ``"rk4"`` where its band does not pay."""
+    if method in BAND_SHOOTING_METHODS and not _shoots_on_band(method, modes, shape):
+        return "rk4"
+    return method
+
+
 def register(
     source: torch.Tensor,
     target: torch.Tensor,
@@ -412,8 +419,7 @@ def register(
         band = BandLimited(shape, level_modes(requested_modes, lvl_metric, shape))
         flash_modes = _band_of(band.modes, shape)
         # "flash" where the band pays, full-resolution RK4 (the same model) where it does not
-        lvl_method = method if method not in BAND_SHOOTING_METHODS else (
-            method if _shoots_on_band(method, flash_modes, shape) else "rk4")
+        lvl_method = _level_method(method, flash_modes, shape)
         x = band.to_band(lvl_metric.apply(v_start, 0.5)).detach().clone().requires_grad_(True)
         # Trial points beyond what the integrator resolves are rejected before integrating them.
         cap = cfl * max_steps if num_steps is None else STABLE_DISPLACEMENT_PER_STEP[method] * num_steps
@@ -479,10 +485,8 @@ def register(
             if shape != spatial:
                 with torch.no_grad():
                     lvl_modes = _band_of(modes_used, shape)
-                    total, _, _ = registration_energy(
-                        v, src, tgt, lvl_metric, sigma, steps_for(v, cfl),
-                        method if _shoots_on_band(method, lvl_modes, shape) or method not in BAND_SHOOTING_METHODS
-                        else "rk4", modes=lvl_modes)
+                    total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps_for(v, cfl),
+                                                      _level_method(method, lvl_modes, shape), modes=lvl_modes)
                 history.append(float(total.sum()))
         v0 = v
 
@@ -491,9 +495,9 @@ def register(
         with torch.no_grad():
             try:
                 modes = _band_of(modes_used, spatial)
-                on_band = _shoots_on_band(method, modes, spatial)
-                vs = shoot(v0, lvl_metric, num_steps=steps, method=method if on_band or method not in
-                           BAND_SHOOTING_METHODS else "rk4", **({"modes": modes} if on_band else {}))
+                final_method = _level_method(method, modes, spatial)
+                band = {"modes": modes} if final_method in BAND_SHOOTING_METHODS else {}
+                vs = shoot(v0, lvl_metric, num_steps=steps, method=final_method, **band)
             except NonFiniteError as err:
                 state["v_max"] = _max_norm(v0)
                 raise diverged(Diverged(len(history), "geodesic"), str(steps)) from err
