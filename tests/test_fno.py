@@ -106,3 +106,19 @@ def test_fno_bad_input():
         SpectralConv(2, 2, 2, modes=0)
     with pytest.raises(ValueError, match="num_steps"):
         LatentGeodesicPropagator(2, 4, num_steps=0)
+
+
+@pytest.mark.parametrize("spatial_dims", [2, 3])
+def test_spectral_conv_batched_matches_single_samples(spatial_dims):
+    """A batch large enough for the real-matmul channel mixing gives each sample's own (broadcast-path) result,
+    values and gradients."""
+    conv = SpectralConv(spatial_dims, 3, 4, modes=3).double()
+    x = torch.randn(9, 3, *([8] * spatial_dims), dtype=torch.float64, requires_grad=True)
+    y = conv(x)
+    (gx,) = torch.autograd.grad(y.square().sum(), x)
+    for b in (0, 8):
+        xb = x[b : b + 1].detach().requires_grad_(True)
+        yb = conv(xb)
+        (gb,) = torch.autograd.grad(yb.square().sum(), xb)
+        torch.testing.assert_close(y[b : b + 1], yb, atol=1e-12, rtol=1e-10)
+        torch.testing.assert_close(gx[b : b + 1], gb, atol=1e-12, rtol=1e-10)

@@ -19,7 +19,6 @@ restricted to the block, and ``v`` is the inverse FFT (``norm="forward"``) of th
 
 from __future__ import annotations
 
-import itertools
 import math
 import operator
 from collections.abc import Sequence
@@ -100,39 +99,47 @@ def band_modes(modes: int | Sequence[int], spatial_shape: Sequence[int]) -> tupl
     return out
 
 
-def _axis_blocks(m: int, n: int) -> list[tuple[slice, slice]]:
-    """(centred band slice, standard FFT-order slice on a grid of n) pairs for the k >= 0 and k < 0 parts."""
-    neg = m // 2  # centred entries 0 .. m//2 - 1 hold k = -m//2 .. -1
-    blocks = [(slice(neg, m), slice(0, m - neg))]
-    if neg:
-        blocks.append((slice(0, neg), slice(n - neg, n)))
-    return blocks
+def _zeros_along(x: torch.Tensor, axis: int, n: int) -> torch.Tensor:
+    shape = list(x.shape)
+    shape[axis] = n
+    return x.new_zeros(shape)
+
+
+# The band <-> spectrum maps below are built of narrow and cat only: writing blocks into a zero tensor in place
+# would make autograd clone the whole spectrum's gradient once per block (measured as a tenth of a 128^3 stage-1
+# step).
 
 
 def _scatter(c: torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
     """Zero-pad a centred band ``(..., *M)`` into the ``rfftn`` half spectrum of grid ``size``."""
     dims = len(size)
     modes = c.shape[-dims:]
-    lead = c.shape[:-dims]
-    out = c.new_zeros((*lead, *size[:-1], size[-1] // 2 + 1))
-    per_axis = [_axis_blocks(m, n) for m, n in zip(modes[:-1], size[:-1])]
     # last axis: only k >= 0 (the real inverse FFT supplies the conjugate half)
-    last = (slice(modes[-1] // 2, modes[-1]), slice(0, modes[-1] - modes[-1] // 2))
-    for combo in itertools.product(*per_axis, [last]):
-        src = (..., *[b[0] for b in combo])
-        dst = (..., *[b[1] for b in combo])
-        out[dst] = c[src]
+    half = modes[-1] // 2
+    out = c.narrow(-1, half, modes[-1] - half)
+    out = torch.cat([out, _zeros_along(out, -1, size[-1] // 2 + 1 - out.shape[-1])], dim=-1)
+    for d in range(dims - 1):
+        axis, m, n = c.ndim - dims + d, modes[d], size[d]
+        neg = m // 2  # centred entries 0 .. m//2 - 1 hold k = -m//2 .. -1, standard order puts them last
+        parts = [out.narrow(axis, neg, m - neg), _zeros_along(out, axis, n - m), out.narrow(axis, 0, neg)]
+        out = torch.cat(parts, dim=axis)
     return out
 
 
 def _gather(xf: torch.Tensor, modes: tuple[int, ...]) -> torch.Tensor:
-    """The centred band ``(..., *modes)`` of a full ``fftn`` spectrum ``(..., *S)`` (standard order)."""
+    """The centred band ``(..., *modes)`` of a full ``fftn`` spectrum ``(..., *S)`` (standard order).
+
+    The unpaired ``k = -M/2`` entry of every even axis is zero (see :func:`_zero_unpaired`)."""
     dims = len(modes)
-    size = xf.shape[-dims:]
-    out = xf.new_zeros((*xf.shape[:-dims], *modes))
-    for combo in itertools.product(*[_axis_blocks(m, n) for m, n in zip(modes, size)]):
-        out[(..., *[b[0] for b in combo])] = xf[(..., *[b[1] for b in combo])]
-    _zero_unpaired(out, modes)
+    out = xf
+    for d, m in enumerate(modes):
+        axis = xf.ndim - dims + d
+        n, neg = out.shape[axis], m // 2
+        if m % 2 == 0 and neg:
+            parts = [_zeros_along(out, axis, 1), out.narrow(axis, n - neg + 1, neg - 1)]
+        else:
+            parts = [out.narrow(axis, n - neg, neg)]
+        out = torch.cat([*parts, out.narrow(axis, 0, m - neg)], dim=axis)
     return out
 
 
@@ -144,6 +151,16 @@ def _zero_unpaired(c: torch.Tensor, modes: tuple[int, ...]) -> None:
             idx = [slice(None)] * c.ndim
             idx[c.ndim - dims + d] = 0
             c[tuple(idx)] = 0
+
+
+def _without_unpaired(c: torch.Tensor, modes: tuple[int, ...]) -> torch.Tensor:
+    """:func:`_zero_unpaired`, out of place and without a copy of ``c`` per axis under autograd."""
+    dims = len(modes)
+    for d, m in enumerate(modes):
+        if m % 2 == 0:
+            axis = c.ndim - dims + d
+            c = torch.cat([_zeros_along(c, axis, 1), c.narrow(axis, 1, m - 1)], dim=axis)
+    return c
 
 
 def check_band(vh: torch.Tensor, name: str, spatial_shape: Sequence[int] | None = None) -> int:
@@ -289,9 +306,11 @@ def pad_band(vh: torch.Tensor, modes: Sequence[int]) -> torch.Tensor:
         raise ValueError(f"`modes` {modes} must be >= the band's modes {small}, one per axis.")
     if small == modes:
         return vh
-    out = vh.new_zeros((*vh.shape[: vh.ndim - len(modes)], *modes))
-    # entry j of an axis with m modes holds k = j - m // 2, so it lands at j - m // 2 + M // 2
-    out[(..., *[slice(b // 2 - a // 2, b // 2 - a // 2 + a) for a, b in zip(small, modes)])] = vh
+    out = vh
+    for d, (a, b) in enumerate(zip(small, modes)):
+        # entry j of an axis with a modes holds k = j - a // 2, so it lands at j - a // 2 + b // 2
+        axis, before = vh.ndim - len(modes) + d, b // 2 - a // 2
+        out = torch.cat([_zeros_along(out, axis, before), out, _zeros_along(out, axis, b - a - before)], dim=axis)
     return out
 
 
@@ -425,8 +444,7 @@ def shoot_band(
     modes = tuple(int(m) for m in vh.shape[2:])
     if vh.shape[0] == 0:
         return vh.unsqueeze(1).expand(0, num_steps + 1, *vh.shape[1:]).clone()
-    vh = vh.clone()
-    _zero_unpaired(vh, modes)
+    vh = _without_unpaired(vh, modes)
     ops = _BandOperators.get(metric, modes, size, derivative, vh.device, vh.real.dtype)
     cs = _integrate_band(vh, ops, num_steps, integrator)
     if not bool(torch.isfinite(torch.view_as_real(cs)).all()):

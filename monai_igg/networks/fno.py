@@ -12,7 +12,6 @@ which the FFT-based global convolution is exact, so no padding is involved anywh
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Sequence
 from typing import Union
 
@@ -33,6 +32,30 @@ def _check_field(x: torch.Tensor, spatial_dims: int, channels: int, name: str) -
         )
     if x.shape[1] != channels:
         raise ValueError(f"{name} must have {channels} channels, got shape {tuple(x.shape)}.")
+
+
+_MATMUL_MIN_BATCH = 8
+
+
+def _mix_channels(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``y[b, o, k] = sum_i x[b, i, k] weight[i, o, k]`` for complex ``x`` (B, I, *P) and ``weight`` (I, O, *P).
+
+    A complex matmul (what ``einsum`` gives) has a backward that loops over the batch of modes on CPU (measured 3x
+    slower on a 16^3 latent grid). Small batches take a broadcast product instead; from 8 samples on, one real
+    batched matmul over the modes, ``[Re x, Im x] @ [[Re w, Im w], [-Im w, Re w]]``, is faster (forward and
+    backward on 2 CPU threads, 20 channels: 1.8 / 1.7 ms at 8 samples, 7.1 / 2.0 ms at 32 on 16 x 8 modes).
+    """
+    b, i = x.shape[:2]
+    if b < _MATMUL_MIN_BATCH:
+        return (x.unsqueeze(2) * weight.unsqueeze(0)).sum(1)
+    o, modes = weight.shape[1], x.shape[2:]
+    p = modes.numel()
+    xr = torch.view_as_real(x).reshape(b, i, p, 2).permute(2, 0, 1, 3).reshape(p, b, 2 * i)
+    w = torch.view_as_real(weight).reshape(i, o, p, 2).permute(2, 0, 1, 3)  # (P, I, O, re/im)
+    wr, wi = w[..., 0], w[..., 1]
+    w_real = torch.stack([torch.stack([wr, wi], dim=-1), torch.stack([-wi, wr], dim=-1)], dim=2)  # (P, I, 2, O, 2)
+    y = torch.bmm(xr, w_real.reshape(p, 2 * i, 2 * o)).reshape(p, b, o, 2)
+    return torch.view_as_complex(y.permute(1, 2, 0, 3).reshape(b, o, *modes, 2).contiguous())
 
 
 class SpectralConv(nn.Module):
@@ -77,21 +100,10 @@ class SpectralConv(nn.Module):
         scale = 1.0 / (in_channels * out_channels)
         self.weight = nn.Parameter(scale * torch.rand(shape))
 
-    def _blocks(self, spatial_shape: Sequence[int]):
-        """Yield (spectrum index, weight index) pairs of slices, one per corner block."""
-        per_axis = []
-        for n, m in zip(spatial_shape[:-1], self.modes[:-1]):
-            pos = min(m, (n + 1) // 2)  # k = 0 .. pos-1
-            neg = min(m, n // 2)  # k = -neg .. -1 (never overlaps the positive block)
-            options = [(slice(0, pos), slice(0, pos))]
-            if neg > 0:
-                options.append((slice(n - neg, n), slice(2 * m - neg, 2 * m)))
-            per_axis.append(options)
-        last = min(self.modes[-1], spatial_shape[-1] // 2 + 1)
-        for combo in itertools.product(*per_axis):
-            spec_idx = (slice(None), slice(None), *[c[0] for c in combo], slice(0, last))
-            w_idx = (slice(None), slice(None), *[c[1] for c in combo], slice(0, last))
-            yield spec_idx, w_idx
+    def _axis_modes(self, spatial_shape: Sequence[int]) -> list[tuple[int, int, int]]:
+        """Per non-last axis ``(n, pos, neg)``: frequencies ``k = 0 .. pos-1`` and ``k = -neg .. -1`` are kept."""
+        # the negative block never overlaps the positive one, also on grids smaller than 2 * modes
+        return [(n, min(m, (n + 1) // 2), min(m, n // 2)) for n, m in zip(spatial_shape[:-1], self.modes[:-1])]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """
@@ -109,9 +121,26 @@ class SpectralConv(nn.Module):
         dims = tuple(range(2, 2 + self.spatial_dims))
         x_ft = torch.fft.rfftn(x, dim=dims)
         weight = torch.view_as_complex(self.weight.to(x.dtype).contiguous())
-        out_ft = x_ft.new_zeros((x.shape[0], self.out_channels, *x_ft.shape[2:]))
-        for spec_idx, w_idx in self._blocks(spatial_shape):
-            out_ft[spec_idx] = torch.einsum("bi...,io...->bo...", x_ft[spec_idx], weight[w_idx])
+        last = min(self.modes[-1], spatial_shape[-1] // 2 + 1)
+        # Gather the kept corner blocks into one compact block, laid out like the weights (k >= 0 first, then
+        # k < 0), mix the channels there, and scatter back by concatenation with zeros: writing each corner into
+        # a zero spectrum in place would cost a copy of the spectrum per corner under autograd.
+        xs, ws = x_ft[..., :last], weight[..., :last]
+        axes = self._axis_modes(spatial_shape)
+        for d, (n, pos, neg) in enumerate(axes):
+            m = self.modes[d]
+            xs = torch.cat([xs.narrow(2 + d, 0, pos), xs.narrow(2 + d, n - neg, neg)], dim=2 + d)
+            if pos < m or neg < m:
+                ws = torch.cat([ws.narrow(2 + d, 0, pos), ws.narrow(2 + d, 2 * m - neg, neg)], dim=2 + d)
+        out_ft = _mix_channels(xs, ws)
+        for d, (n, pos, neg) in enumerate(axes):
+            gap = list(out_ft.shape)
+            gap[2 + d] = n - pos - neg
+            parts = [out_ft.narrow(2 + d, 0, pos), out_ft.new_zeros(gap), out_ft.narrow(2 + d, pos, neg)]
+            out_ft = torch.cat(parts, dim=2 + d)
+        pad = list(out_ft.shape)
+        pad[-1] = x_ft.shape[-1] - last
+        out_ft = torch.cat([out_ft, out_ft.new_zeros(pad)], dim=-1)
         return torch.fft.irfftn(out_ft, s=spatial_shape, dim=dims)
 
     def extra_repr(self) -> str:
