@@ -122,3 +122,27 @@ def test_spectral_conv_batched_matches_single_samples(spatial_dims):
         (gb,) = torch.autograd.grad(yb.square().sum(), xb)
         torch.testing.assert_close(y[b : b + 1], yb, atol=1e-12, rtol=1e-10)
         torch.testing.assert_close(gx[b : b + 1], gb, atol=1e-12, rtol=1e-10)
+
+
+def test_spectral_conv_inference_cache_follows_weight_updates():
+    """Without autograd the compact weight block is reused across calls, but never after the weights change (an
+    optimiser step, load_state_dict): the result is always that of the current weights."""
+    conv = SpectralConv(3, 2, 2, modes=4).double()  # an 8^3 grid keeps a sub-block of the 8-per-axis weights
+    fresh = SpectralConv(3, 2, 2, modes=4).double()
+    x = torch.randn(1, 2, 6, 6, 6, dtype=torch.float64)
+    with torch.no_grad():
+        first = conv(x)
+        torch.testing.assert_close(conv(x), first)
+        conv.weight.mul_(2.0)
+        torch.testing.assert_close(conv(x), 2.0 * first)
+        conv.load_state_dict(fresh.state_dict())
+        torch.testing.assert_close(conv(x), fresh(x))
+    opt = torch.optim.SGD(conv.parameters(), lr=1.0)
+    conv(x).square().sum().backward()
+    opt.step()
+    with torch.no_grad():
+        stepped = conv(x)
+    assert not torch.allclose(stepped, fresh(x).detach())
+    uncached = SpectralConv(3, 2, 2, modes=4).double()
+    uncached.load_state_dict(conv.state_dict())
+    torch.testing.assert_close(stepped, uncached(x).detach())  # with autograd: nothing cached

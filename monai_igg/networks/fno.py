@@ -37,13 +37,24 @@ def _check_field(x: torch.Tensor, spatial_dims: int, channels: int, name: str) -
 _MATMUL_MIN_BATCH = 8
 
 
-def _mix_channels(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+def _real_block_weight(weight: torch.Tensor) -> torch.Tensor:
+    """``(I, O, *P)`` complex -> ``(P, 2I, 2O)`` real ``[[Re w, Im w], [-Im w, Re w]]`` per mode."""
+    i, o = weight.shape[:2]
+    p = weight.shape[2:].numel()
+    w = torch.view_as_real(weight).reshape(i, o, p, 2).permute(2, 0, 1, 3)  # (P, I, O, re/im)
+    wr, wi = w[..., 0], w[..., 1]
+    w_real = torch.stack([torch.stack([wr, wi], dim=-1), torch.stack([-wi, wr], dim=-1)], dim=2)  # (P, I, 2, O, 2)
+    return w_real.reshape(p, 2 * i, 2 * o)
+
+
+def _mix_channels(x: torch.Tensor, weight: torch.Tensor, real_weight=None) -> torch.Tensor:
     """``y[b, o, k] = sum_i x[b, i, k] weight[i, o, k]`` for complex ``x`` (B, I, *P) and ``weight`` (I, O, *P).
 
     A complex matmul (what ``einsum`` gives) has a backward that loops over the batch of modes on CPU (measured 3x
     slower on a 16^3 latent grid). Small batches take a broadcast product instead; from 8 samples on, one real
     batched matmul over the modes, ``[Re x, Im x] @ [[Re w, Im w], [-Im w, Re w]]``, is faster (forward and
     backward on 2 CPU threads, 20 channels: 1.8 / 1.7 ms at 8 samples, 7.1 / 2.0 ms at 32 on 16 x 8 modes).
+    ``real_weight`` is a callable giving :func:`_real_block_weight` of ``weight`` (so that a caller may cache it).
     """
     b, i = x.shape[:2]
     if b < _MATMUL_MIN_BATCH:
@@ -51,12 +62,9 @@ def _mix_channels(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     o, modes = weight.shape[1], x.shape[2:]
     p = modes.numel()
     xr = torch.view_as_real(x).reshape(b, i, p, 2).permute(2, 0, 1, 3).reshape(p, b, 2 * i)
-    w = torch.view_as_real(weight).reshape(i, o, p, 2).permute(2, 0, 1, 3)  # (P, I, O, re/im)
-    wr, wi = w[..., 0], w[..., 1]
-    w_real = torch.stack([torch.stack([wr, wi], dim=-1), torch.stack([-wi, wr], dim=-1)], dim=2)  # (P, I, 2, O, 2)
-    y = torch.bmm(xr, w_real.reshape(p, 2 * i, 2 * o)).reshape(p, b, o, 2)
+    w_real = real_weight() if real_weight is not None else _real_block_weight(weight)
+    y = torch.bmm(xr, w_real).reshape(p, b, o, 2)
     return torch.view_as_complex(y.permute(1, 2, 0, 3).reshape(b, o, *modes, 2).contiguous())
-
 
 class SpectralConv(nn.Module):
     """Global convolution parameterised by complex weights on the lowest Fourier modes.
@@ -99,6 +107,36 @@ class SpectralConv(nn.Module):
         shape = (in_channels, out_channels, *[2 * m for m in modes_t[:-1]], modes_t[-1], 2)
         scale = 1.0 / (in_channels * out_channels)
         self.weight = nn.Parameter(scale * torch.rand(shape))
+        self._block_cache: tuple | None = None  # see _weight_block
+
+    def _weight_block(self, spatial_shape: tuple[int, ...], dtype: torch.dtype):
+        """The complex weights of the frequencies a grid keeps, compact, and a callable giving their real block form.
+
+        Without autograd (inference: the latent geodesic's T steps reuse one grid) the block is cached until the
+        weights change (``_version`` counts in-place updates: optimiser steps, ``load_state_dict``).
+        """
+        key = None
+        if not (torch.is_grad_enabled() and self.weight.requires_grad):
+            key = (spatial_shape, dtype, self.weight.device, self.weight.data_ptr(), self.weight._version)
+            if self._block_cache is not None and self._block_cache[0] == key:
+                return self._block_cache[1], self._block_cache[2]
+        last = min(self.modes[-1], spatial_shape[-1] // 2 + 1)
+        ws = torch.view_as_complex(self.weight.to(dtype).contiguous())[..., :last]
+        for d, (_, pos, neg) in enumerate(self._axis_modes(spatial_shape)):
+            m = self.modes[d]
+            if pos < m or neg < m:
+                ws = torch.cat([ws.narrow(2 + d, 0, pos), ws.narrow(2 + d, 2 * m - neg, neg)], dim=2 + d)
+        if key is None:
+            return ws, None
+        real: list = []
+
+        def real_weight():
+            if not real:
+                real.append(_real_block_weight(ws))
+            return real[0]
+
+        self._block_cache = (key, ws, real_weight)
+        return ws, real_weight
 
     def _axis_modes(self, spatial_shape: Sequence[int]) -> list[tuple[int, int, int]]:
         """Per non-last axis ``(n, pos, neg)``: frequencies ``k = 0 .. pos-1`` and ``k = -neg .. -1`` are kept."""
@@ -120,27 +158,28 @@ class SpectralConv(nn.Module):
         spatial_shape = tuple(x.shape[2:])
         dims = tuple(range(2, 2 + self.spatial_dims))
         x_ft = torch.fft.rfftn(x, dim=dims)
-        weight = torch.view_as_complex(self.weight.to(x.dtype).contiguous())
         last = min(self.modes[-1], spatial_shape[-1] // 2 + 1)
         # Gather the kept corner blocks into one compact block, laid out like the weights (k >= 0 first, then
         # k < 0), mix the channels there, and scatter back by concatenation with zeros: writing each corner into
-        # a zero spectrum in place would cost a copy of the spectrum per corner under autograd.
-        xs, ws = x_ft[..., :last], weight[..., :last]
+        # a zero spectrum in place would cost a copy of the spectrum per corner under autograd. An axis whose
+        # every frequency is kept is already in that layout.
+        xs = x_ft[..., :last]
         axes = self._axis_modes(spatial_shape)
         for d, (n, pos, neg) in enumerate(axes):
-            m = self.modes[d]
-            xs = torch.cat([xs.narrow(2 + d, 0, pos), xs.narrow(2 + d, n - neg, neg)], dim=2 + d)
-            if pos < m or neg < m:
-                ws = torch.cat([ws.narrow(2 + d, 0, pos), ws.narrow(2 + d, 2 * m - neg, neg)], dim=2 + d)
-        out_ft = _mix_channels(xs, ws)
+            if pos + neg < n:
+                xs = torch.cat([xs.narrow(2 + d, 0, pos), xs.narrow(2 + d, n - neg, neg)], dim=2 + d)
+        ws, real_ws = self._weight_block(spatial_shape, x.dtype)
+        out_ft = _mix_channels(xs, ws, real_ws)
         for d, (n, pos, neg) in enumerate(axes):
-            gap = list(out_ft.shape)
-            gap[2 + d] = n - pos - neg
-            parts = [out_ft.narrow(2 + d, 0, pos), out_ft.new_zeros(gap), out_ft.narrow(2 + d, pos, neg)]
-            out_ft = torch.cat(parts, dim=2 + d)
-        pad = list(out_ft.shape)
-        pad[-1] = x_ft.shape[-1] - last
-        out_ft = torch.cat([out_ft, out_ft.new_zeros(pad)], dim=-1)
+            if pos + neg < n:
+                gap = list(out_ft.shape)
+                gap[2 + d] = n - pos - neg
+                parts = [out_ft.narrow(2 + d, 0, pos), out_ft.new_zeros(gap), out_ft.narrow(2 + d, pos, neg)]
+                out_ft = torch.cat(parts, dim=2 + d)
+        if last < x_ft.shape[-1]:
+            pad = list(out_ft.shape)
+            pad[-1] = x_ft.shape[-1] - last
+            out_ft = torch.cat([out_ft, out_ft.new_zeros(pad)], dim=-1)
         return torch.fft.irfftn(out_ft, s=spatial_shape, dim=dims)
 
     def extra_repr(self) -> str:
