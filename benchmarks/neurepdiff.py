@@ -13,7 +13,8 @@
 4. Times the latent geodesic from ``z0`` (propagate + decode, on the decoder's band and at full resolution)
    against decode + numerical shooting of the same ``v0`` (full-resolution RK4 and Euler, FLASH on the band,
    same T) at 128^2 batch 32, 64^3 and 128^3 batch 1, in the same process on the same device, and prints the
-   ratios.
+   ratios; for the default decoder and two lighter ones (channels 8, 16, 32; and also without the extra stride-1
+   blocks, ``blocks_per_level=0``). ``--channels`` / ``--blocks-per-level`` train such a decoder in step 2.
 5. With the shipped autoencoders of the 2D and 3D brain bundles (``--accuracy-bundles``), on their quick
    cohorts' held-out pairs: the per-step error of the latent path and of FLASH against full-resolution RK4.
 
@@ -62,6 +63,8 @@ def parse_args(argv=None):
     p.add_argument("--fno-width", type=int, default=20)
     p.add_argument("--fno-layers", type=int, default=4)
     p.add_argument("--channels", type=int, nargs="+", default=None, help="encoder/decoder channels per level")
+    p.add_argument("--blocks-per-level", type=int, default=1,
+                   help="stride-1 convolution blocks per level of the encoder and decoder")
     p.add_argument("--num-steps", type=int, default=7)
     # The paper alternates encoder/decoder and propagator training and ends jointly; with a CPU budget of
     # a few hundred iterations a last short propagator stage re-fits G to the encoder/decoder moved by
@@ -250,7 +253,7 @@ def main(argv=None) -> dict:
     cfg = dict(
         spatial_dims=2, in_channels=1, latent_channels=args.latent_channels, downsample=args.downsample,
         num_steps=args.num_steps, metric=metric.config(), fno_modes=args.fno_modes, fno_width=args.fno_width,
-        fno_layers=args.fno_layers, channels=args.channels,
+        fno_layers=args.fno_layers, channels=args.channels, blocks_per_level=args.blocks_per_level,
     )
     report: dict = {"args": vars(args), "device": str(device)}
     if device.type == "cuda":
@@ -315,6 +318,8 @@ def main(argv=None) -> dict:
     timing = {
         "default channels": {**cfg, "downsample": 8, "channels": None},
         "light channels (8, 16, 32)": {**cfg, "downsample": 8, "channels": [8, 16, 32]},
+        "light channels (8, 16, 32), no extra blocks": {**cfg, "downsample": 8, "channels": [8, 16, 32],
+                                                        "blocks_per_level": 0},
     }
     report["speed"] = {}
     for name, tcfg in timing.items():
