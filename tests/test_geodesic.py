@@ -269,6 +269,8 @@ def test_compiled_coadjoint_is_the_eager_one_and_falls_back_loudly(monkeypatch):
         v, m = (torch.randn(2, len(shape), *shape, generator=g, dtype=torch.float64) for _ in "vm")
         # the functional form that torch.compile fuses is the same arithmetic as the in-place eager kernel
         torch.testing.assert_close(0.5 * epdiff._coadjoint_functional(v, m), coadjoint(v, m))
+    # the compiled kernel serves where the fused CPU loop does not (autograd, CUDA): take the loop away here
+    monkeypatch.setattr(epdiff, "fused_coadjoint", lambda v, m: None)
     v0 = smooth_field((16, 16), 2.0)
     ref = shoot(v0, METRIC, num_steps=4)
     # a private switch for this test, so that the suite's own setting is untouched
@@ -295,6 +297,7 @@ def test_compiled_coadjoint_is_the_eager_one_and_falls_back_loudly(monkeypatch):
 def test_compiled_coadjoint_shoots_the_same_geodesic(monkeypatch):
     from monai_igg.geodesic import epdiff
 
+    monkeypatch.setattr(epdiff, "fused_coadjoint", lambda v, m: None)  # as above: the compiled path itself
     v0 = smooth_field((24, 20), 2.0, dtype=torch.float32)
     ref = shoot(v0, METRIC, num_steps=4)
     monkeypatch.setattr(epdiff, "_COMPILE", {"enabled": True, "fn": None, "failed": False})
@@ -311,3 +314,53 @@ def test_compiled_coadjoint_shoots_the_same_geodesic(monkeypatch):
     monkeypatch.setattr(epdiff, "_COMPILE", {"enabled": False, "fn": None, "failed": False})
     ref_grad = torch.autograd.grad(shoot(v, METRIC, num_steps=4)[:, -1].square().sum(), v)[0]
     assert rel(grad, ref_grad) < 1e-10
+
+
+@pytest.mark.parametrize("shape", [(12, 10), (7, 1), (2, 5), (6, 7, 8), (3, 1, 4)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fused_coadjoint_is_the_eager_one(shape, dtype):
+    """The fused CPU loop (no autograd) gives the eager kernel's values to rounding, wrapped borders and axes of
+    1 or 2 voxels included; under autograd it steps aside for the differentiable kernel."""
+    from monai_igg.geodesic import epdiff
+    from monai_igg.geodesic._coadjoint_cpu import fused_coadjoint
+
+    g = torch.Generator().manual_seed(3)
+    v, m = (torch.randn(2, len(shape), *shape, generator=g, dtype=dtype) for _ in "vm")
+    fused = fused_coadjoint(v, m)
+    assert fused is not None and fused.dtype == dtype and fused.shape == v.shape
+    eager = epdiff._coadjoint_eager(v, m)
+    tol = 1e-6 if dtype == torch.float32 else 1e-13
+    assert float((fused - eager).abs().max()) <= tol * float(eager.abs().max())
+    # a non-contiguous input is read as the field it is
+    vt = v.transpose(-1, -2).contiguous().transpose(-1, -2)
+    torch.testing.assert_close(fused_coadjoint(vt, m), fused)
+    assert fused_coadjoint(v.requires_grad_(True), m) is None
+    assert fused_coadjoint(v.detach().to(torch.float16), m.to(torch.float16)) is None
+
+
+def test_fused_coadjoint_from_two_threads_at_once():
+    """Launches from concurrent Python threads (a thread-based data loader) are serialised, not a crash."""
+    import threading
+
+    from monai_igg.geodesic._coadjoint_cpu import fused_coadjoint
+
+    v, m = torch.randn(2, 2, 2, 32, 32)
+    expected = fused_coadjoint(v, m)
+    results = []
+    threads = [threading.Thread(target=lambda: results.append(fused_coadjoint(v, m))) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(results) == 4 and all(torch.equal(r, expected) for r in results)
+
+
+def test_shoot_without_numba_is_the_same_geodesic(monkeypatch):
+    """Without numba (a trimmed environment) the eager kernel shoots the same geodesic."""
+    from monai_igg.geodesic import _coadjoint_cpu
+
+    v0 = smooth_field((16, 12), 2.0)
+    ref = shoot(v0, METRIC, num_steps=4)
+    monkeypatch.setattr(_coadjoint_cpu, "_STATE", {"kernels": None, "failed": True})
+    assert _coadjoint_cpu.fused_coadjoint(v0, v0) is None
+    assert rel(shoot(v0, METRIC, num_steps=4), ref) < 1e-12

@@ -142,8 +142,10 @@ def test_convergence_stops_before_max_iter():
 
 
 def test_folding_retry_reports_what_changed():
-    # A very rough metric and a tiny sigma fold; the retries halve the Courant number (more steps).
-    src, tgt, _ = _pair((16, 16), 2.5, seed=4)
+    # A very rough metric and a tiny sigma fold; the retries halve the Courant number (more steps). Where the fold
+    # appears is chaotic in the pair's rounding for smaller displacements: this pair folds with either coadjoint
+    # kernel (eager, fused).
+    src, tgt, _ = _pair((16, 16), 3.0, seed=6)
     rough = FluidMetric(alpha=0.01, power=1.0)
     base = register(src, tgt, rough, sigma=1e-3, max_iter=40, fold_retries=0)
     assert float(base.detjac.min()) <= 0 and base.retries == []

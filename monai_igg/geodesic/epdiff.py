@@ -30,6 +30,7 @@ from collections.abc import Sequence
 import torch
 
 from ._checks import EnergyDriftWarning, NonFiniteError, check_vector_field, compute_dtype
+from ._coadjoint_cpu import fused_coadjoint
 from .differential import _wrapped_difference, jacobian_determinant, jacobian_matrix
 from .flash import _from_band, band_modes, shoot_band, to_band
 from .interpolation import _identity_grid, sample_periodic
@@ -112,7 +113,14 @@ def _coadjoint_functional(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
 
 
 def _coadjoint_doubled(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-    """``2 ad*_v m``: every term holds one central difference, whose 1/2 the callers fold into ``K``."""
+    """``2 ad*_v m``: every term holds one central difference, whose 1/2 the callers fold into ``K``.
+
+    Without autograd on CPU the fused loop of :mod:`._coadjoint_cpu` (numba); elsewhere the ``torch.compile``'d
+    kernel when :func:`use_compiled_kernels` asks for it, else the eager one. All give the same values to rounding.
+    """
+    fused = fused_coadjoint(v, m)
+    if fused is not None:
+        return fused
     if _COMPILE["enabled"] and not _COMPILE["failed"] and min(v.shape[2:]) >= 3:
         try:
             if _COMPILE["fn"] is None:

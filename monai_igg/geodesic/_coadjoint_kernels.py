@@ -1,0 +1,83 @@
+"""numba kernels of :mod:`monai_igg.geodesic._coadjoint_cpu` (imported on first use: numba takes a while to load).
+
+Module-level functions, so that numba's on-disk cache (``cache=True``) serves later processes without a compile.
+"""
+
+from numba import njit, prange
+
+__all__ = ["coadjoint2", "coadjoint3"]
+
+
+@njit(inline="always")
+def point2(v, m, out, b, y, yp, ym, x, xp, xm):
+    v0, v1 = v[b, 0, y, x], v[b, 1, y, x]
+    m0, m1 = m[b, 0, y, x], m[b, 1, y, x]
+    # aDJ = d_D v_J, cDJ = d_D m_J (doubled central differences), D the spatial axis
+    a00, a01 = v[b, 0, yp, x] - v[b, 0, ym, x], v[b, 1, yp, x] - v[b, 1, ym, x]
+    c00, c01 = m[b, 0, yp, x] - m[b, 0, ym, x], m[b, 1, yp, x] - m[b, 1, ym, x]
+    a10, a11 = v[b, 0, y, xp] - v[b, 0, y, xm], v[b, 1, y, xp] - v[b, 1, y, xm]
+    c10, c11 = m[b, 0, y, xp] - m[b, 0, y, xm], m[b, 1, y, xp] - m[b, 1, y, xm]
+    div = a00 + a11
+    # [(Dm) v]_i + [(Dv)^T m]_i + m_i div v
+    out[b, 0, y, x] = (c00 * v0 + c10 * v1) + (a00 * m0 + a01 * m1) + m0 * div
+    out[b, 1, y, x] = (c01 * v0 + c11 * v1) + (a10 * m0 + a11 * m1) + m1 * div
+
+
+@njit(parallel=True, cache=True)
+def coadjoint2(v, m, out):
+    nb, _, h, w = v.shape
+    for row in prange(nb * h):
+        b, y = row // h, row % h
+        yp = y + 1 if y + 1 < h else 0
+        ym = y - 1 if y > 0 else h - 1
+        # the wrapped first and last columns apart, so that the interior loop has unit-stride neighbours
+        point2(v, m, out, b, y, yp, ym, 0, 1 % w, w - 1)
+        for x in range(1, w - 1):
+            point2(v, m, out, b, y, yp, ym, x, x + 1, x - 1)
+        if w > 1:
+            point2(v, m, out, b, y, yp, ym, w - 1, 0, w - 2)
+
+
+@njit(inline="always")
+def point3(v, m, out, b, z, zp, zm, y, yp, ym, x, xp, xm):
+    v0, v1, v2 = v[b, 0, z, y, x], v[b, 1, z, y, x], v[b, 2, z, y, x]
+    m0, m1, m2 = m[b, 0, z, y, x], m[b, 1, z, y, x], m[b, 2, z, y, x]
+    a00 = v[b, 0, zp, y, x] - v[b, 0, zm, y, x]
+    a01 = v[b, 1, zp, y, x] - v[b, 1, zm, y, x]
+    a02 = v[b, 2, zp, y, x] - v[b, 2, zm, y, x]
+    c00 = m[b, 0, zp, y, x] - m[b, 0, zm, y, x]
+    c01 = m[b, 1, zp, y, x] - m[b, 1, zm, y, x]
+    c02 = m[b, 2, zp, y, x] - m[b, 2, zm, y, x]
+    a10 = v[b, 0, z, yp, x] - v[b, 0, z, ym, x]
+    a11 = v[b, 1, z, yp, x] - v[b, 1, z, ym, x]
+    a12 = v[b, 2, z, yp, x] - v[b, 2, z, ym, x]
+    c10 = m[b, 0, z, yp, x] - m[b, 0, z, ym, x]
+    c11 = m[b, 1, z, yp, x] - m[b, 1, z, ym, x]
+    c12 = m[b, 2, z, yp, x] - m[b, 2, z, ym, x]
+    a20 = v[b, 0, z, y, xp] - v[b, 0, z, y, xm]
+    a21 = v[b, 1, z, y, xp] - v[b, 1, z, y, xm]
+    a22 = v[b, 2, z, y, xp] - v[b, 2, z, y, xm]
+    c20 = m[b, 0, z, y, xp] - m[b, 0, z, y, xm]
+    c21 = m[b, 1, z, y, xp] - m[b, 1, z, y, xm]
+    c22 = m[b, 2, z, y, xp] - m[b, 2, z, y, xm]
+    div = a00 + a11 + a22
+    out[b, 0, z, y, x] = (c00 * v0 + c10 * v1 + c20 * v2) + (a00 * m0 + a01 * m1 + a02 * m2) + m0 * div
+    out[b, 1, z, y, x] = (c01 * v0 + c11 * v1 + c21 * v2) + (a10 * m0 + a11 * m1 + a12 * m2) + m1 * div
+    out[b, 2, z, y, x] = (c02 * v0 + c12 * v1 + c22 * v2) + (a20 * m0 + a21 * m1 + a22 * m2) + m2 * div
+
+
+@njit(parallel=True, cache=True)
+def coadjoint3(v, m, out):
+    nb, _, d, h, w = v.shape
+    for row in prange(nb * d * h):
+        b, rest = row // (d * h), row % (d * h)
+        z, y = rest // h, rest % h
+        zp = z + 1 if z + 1 < d else 0
+        zm = z - 1 if z > 0 else d - 1
+        yp = y + 1 if y + 1 < h else 0
+        ym = y - 1 if y > 0 else h - 1
+        point3(v, m, out, b, z, zp, zm, y, yp, ym, 0, 1 % w, w - 1)
+        for x in range(1, w - 1):
+            point3(v, m, out, b, z, zp, zm, y, yp, ym, x, x + 1, x - 1)
+        if w > 1:
+            point3(v, m, out, b, z, zp, zm, y, yp, ym, w - 1, 0, w - 2)
