@@ -74,6 +74,8 @@ _COMPILE = {"enabled": os.environ.get("MONAI_IGG_COMPILE", "0") not in ("", "0")
 def use_compiled_kernels(enabled: bool = True) -> bool:
     """Fuse the full-resolution EPDiff coadjoint ``ad*_v m`` with ``torch.compile`` (the memory-bound part of a step).
 
+    On CPU without autograd a fused numba loop serves already (see :func:`_coadjoint_doubled`); this switch is for
+    the steps that autograd differentiates and for CUDA.
     The eager kernel makes about 50 passes over scalar fields per stage (each central difference, product and sum
     is its own pass); the compiled one reads ``v`` and ``m`` and writes the result in a few fused loops. Values are
     those of the eager kernel to float rounding. Each new shape / dtype / device compiles once (seconds); on CPU
