@@ -334,8 +334,25 @@ def test_fused_coadjoint_is_the_eager_one(shape, dtype):
     # a non-contiguous input is read as the field it is
     vt = v.transpose(-1, -2).contiguous().transpose(-1, -2)
     torch.testing.assert_close(fused_coadjoint(vt, m), fused)
-    assert fused_coadjoint(v.requires_grad_(True), m) is None
     assert fused_coadjoint(v.detach().to(torch.float16), m.to(torch.float16)) is None
+
+
+@pytest.mark.parametrize("shape", [(5, 6), (2, 7), (4, 3, 5), (1, 4, 3)])
+def test_fused_coadjoint_gradient(shape):
+    """Under autograd the fused forward and backward loops: gradcheck in float64, and the eager kernel's
+    gradients to rounding (wrapped borders and axes of 1 or 2 voxels included)."""
+    from monai_igg.geodesic import epdiff
+    from monai_igg.geodesic._coadjoint_cpu import fused_coadjoint
+
+    g = torch.Generator().manual_seed(11)
+    v, m, w = (torch.randn(2, len(shape), *shape, generator=g, dtype=torch.float64) for _ in "vmw")
+    v.requires_grad_(True)
+    m.requires_grad_(True)
+    assert torch.autograd.gradcheck(fused_coadjoint, (v, m))
+    fused = torch.autograd.grad((fused_coadjoint(v, m) * w).sum(), (v, m))
+    eager = torch.autograd.grad((epdiff._coadjoint_eager(v, m) * w).sum(), (v, m))
+    for a, b in zip(fused, eager):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-10)
 
 
 def test_fused_coadjoint_from_two_threads_at_once():

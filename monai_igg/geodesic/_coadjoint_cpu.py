@@ -1,4 +1,4 @@
-"""The full-resolution EPDiff coadjoint ``2 ad*_v m`` as one fused CPU loop (numba), for steps without autograd.
+"""The full-resolution EPDiff coadjoint ``2 ad*_v m`` as one fused CPU loop (numba), and its gradient.
 
 The eager kernel (:func:`monai_igg.geodesic.epdiff._coadjoint_eager`) makes one pass over memory per central
 difference, product and sum, and the step is memory bound: on one thread it took 1.5-2 FFT round trips of the same
@@ -10,7 +10,10 @@ The arithmetic is that of the eager kernel (periodic central differences without
 into ``K``; the same sums), so the two agree to rounding. Dimension ``d`` of the velocity is its component along
 spatial axis ``d`` (MONAI ``ddf`` convention).
 
-numba is imported on first use. Without it, or for a tensor that is not a contiguous float32 / float64 CPU tensor,
+Under autograd its backward is a second fused loop (the adjoint of a periodic central difference is minus itself):
+forward and backward together took 42 ms against 58 ms for the eager kernel's, 32 fields of 128^2, one thread.
+
+numba is imported on first use. Without it, or for a tensor that is not a float32 / float64 CPU tensor,
 :func:`fused_coadjoint` returns ``None`` and the caller uses the eager kernel.
 """
 
@@ -19,6 +22,7 @@ from __future__ import annotations
 import threading
 
 import torch
+from torch.autograd.function import once_differentiable
 
 __all__ = ["fused_coadjoint"]
 
@@ -31,19 +35,52 @@ _LOCK = threading.Lock()
 def _kernels():
     if _STATE["kernels"] is None and not _STATE["failed"]:
         try:
-            from ._coadjoint_kernels import coadjoint2, coadjoint3
+            from ._coadjoint_kernels import coadjoint2, coadjoint3, coadjoint_backward
         except ImportError:  # numba is a dependency, but a trimmed environment may lack it: eager then
             _STATE["failed"] = True
         else:
-            _STATE["kernels"] = {2: coadjoint2, 3: coadjoint3}
+            _STATE["kernels"] = {2: coadjoint2, 3: coadjoint3, "backward": coadjoint_backward}
     return _STATE["kernels"]
+
+
+def _launch(kernel, *tensors: torch.Tensor) -> None:
+    import numba
+
+    with _LOCK:
+        # the same parallelism as torch's own kernels (torch.set_num_threads)
+        numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+        kernel(*(t.detach().numpy() for t in tensors))
+
+
+def _forward(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    out = torch.empty_like(v)
+    _launch(_STATE["kernels"][v.ndim - 2], v, m, out)
+    return out
+
+
+class _FusedCoadjoint(torch.autograd.Function):
+    """``2 ad*_v m`` by the fused loops, forward and backward (the backward has no backward of its own)."""
+
+    @staticmethod
+    def forward(ctx, v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(v, m)
+        return _forward(v, m)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        v, m = ctx.saved_tensors
+        grad_v, grad_m = torch.empty_like(v), torch.empty_like(m)
+        as_3d = (lambda t: t.unsqueeze(2)) if v.ndim == 4 else (lambda t: t)  # 2D: (B, 2, 1, H, W)
+        _launch(_STATE["kernels"]["backward"], *(as_3d(t) for t in (v, m, grad.contiguous(), grad_v, grad_m)))
+        return grad_v, grad_m
 
 
 def fused_coadjoint(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor | None:
     """``2 ad*_v m`` by the fused loop, or ``None`` where it does not apply.
 
-    It applies to contiguous float32 / float64 CPU tensors ``(B, D, *S)`` with ``D == len(S)`` in {2, 3}, of one
-    dtype, when no gradient is needed (the loop has no backward).
+    It applies to float32 / float64 CPU tensors ``(B, D, *S)`` with ``D == len(S)`` in {2, 3}, of one dtype. Under
+    autograd the backward is a fused loop too (first derivatives only: no double backward).
 
     Args:
         v: velocity ``(B, D, *S)``.
@@ -62,18 +99,11 @@ def fused_coadjoint(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor | None:
         or v.dtype not in (torch.float32, torch.float64)
         or m.dtype != v.dtype
         or v.numel() == 0
-        or (torch.is_grad_enabled() and (v.requires_grad or m.requires_grad))
     ):
         return None
-    kernels = _kernels()
-    if kernels is None:
+    if _kernels() is None:
         return None
-    import numba
-
     v, m = v.contiguous(), m.contiguous()
-    out = torch.empty_like(v)
-    with _LOCK:
-        # the same parallelism as torch's own kernels (torch.set_num_threads)
-        numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
-        kernels[dims](v.detach().numpy(), m.detach().numpy(), out.numpy())
-    return out
+    if torch.is_grad_enabled() and (v.requires_grad or m.requires_grad):
+        return _FusedCoadjoint.apply(v, m)
+    return _forward(v, m)

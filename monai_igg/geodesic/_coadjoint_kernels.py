@@ -5,7 +5,7 @@ Module-level functions, so that numba's on-disk cache (``cache=True``) serves la
 
 from numba import njit, prange
 
-__all__ = ["coadjoint2", "coadjoint3"]
+__all__ = ["coadjoint2", "coadjoint3", "coadjoint_backward"]
 
 
 @njit(inline="always")
@@ -81,3 +81,59 @@ def coadjoint3(v, m, out):
             point3(v, m, out, b, z, zp, zm, y, yp, ym, x, x + 1, x - 1)
         if w > 1:
             point3(v, m, out, b, z, zp, zm, y, yp, ym, w - 1, 0, w - 2)
+
+
+@njit(inline="always")
+def neighbours(axis, z, y, x, zp, zm, yp, ym, xp, xm):
+    """The voxels one step ahead and behind along ``axis`` (0, 1, 2 = z, y, x) of ``(z, y, x)``."""
+    if axis == 0:
+        return zp, y, x, zm, y, x
+    if axis == 1:
+        return z, yp, x, z, ym, x
+    return z, y, xp, z, y, xm
+
+
+@njit(parallel=True, cache=True)
+def coadjoint_backward(v, m, g, grad_v, grad_m):
+    """Gradients of ``<g, 2 ad*_v m>`` with respect to ``v`` and ``m``, on ``(B, D, Z, Y, X)`` views.
+
+    A 2D field is passed as ``(B, 2, 1, H, W)``: component ``c`` moves along axis ``c + 3 - D``. With
+    ``out_i = sum_d v_d dd m_i + sum_j m_j di v_j + m_i div v`` (``dd`` the doubled central difference along axis
+    ``d``, whose adjoint on the torus is ``-dd``):
+
+    - ``grad_m_i = -sum_d dd(g_i v_d) + sum_k g_k dk v_i + g_i div v``;
+    - ``grad_v_i = sum_j g_j di m_j - sum_k dk(g_k m_i) - di(g . m)``.
+    """
+    nb, nd, dz, dy, dx = v.shape
+    off = 3 - nd
+    for row in prange(nb * dz * dy):
+        b, rest = row // (dz * dy), row % (dz * dy)
+        z, y = rest // dy, rest % dy
+        zp = z + 1 if z + 1 < dz else 0
+        zm = z - 1 if z > 0 else dz - 1
+        yp = y + 1 if y + 1 < dy else 0
+        ym = y - 1 if y > 0 else dy - 1
+        for x in range(dx):
+            xp = x + 1 if x + 1 < dx else 0
+            xm = x - 1 if x > 0 else dx - 1
+            div = 0.0
+            for c in range(nd):
+                za, ya, xa, zb, yb, xb = neighbours(c + off, z, y, x, zp, zm, yp, ym, xp, xm)
+                div += v[b, c, za, ya, xa] - v[b, c, zb, yb, xb]
+            for i in range(nd):
+                acc_m = g[b, i, z, y, x] * div
+                acc_v = 0.0
+                for k in range(nd):
+                    za, ya, xa, zb, yb, xb = neighbours(k + off, z, y, x, zp, zm, yp, ym, xp, xm)
+                    acc_m -= g[b, i, za, ya, xa] * v[b, k, za, ya, xa] - g[b, i, zb, yb, xb] * v[b, k, zb, yb, xb]
+                    acc_m += g[b, k, z, y, x] * (v[b, i, za, ya, xa] - v[b, i, zb, yb, xb])
+                    acc_v -= g[b, k, za, ya, xa] * m[b, i, za, ya, xa] - g[b, k, zb, yb, xb] * m[b, i, zb, yb, xb]
+                za, ya, xa, zb, yb, xb = neighbours(i + off, z, y, x, zp, zm, yp, ym, xp, xm)
+                ahead = 0.0
+                behind = 0.0
+                for j in range(nd):
+                    acc_v += g[b, j, z, y, x] * (m[b, j, za, ya, xa] - m[b, j, zb, yb, xb])
+                    ahead += g[b, j, za, ya, xa] * m[b, j, za, ya, xa]
+                    behind += g[b, j, zb, yb, xb] * m[b, j, zb, yb, xb]
+                grad_m[b, i, z, y, x] = acc_m
+                grad_v[b, i, z, y, x] = acc_v - (ahead - behind)

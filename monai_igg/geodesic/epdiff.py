@@ -74,8 +74,8 @@ _COMPILE = {"enabled": os.environ.get("MONAI_IGG_COMPILE", "0") not in ("", "0")
 def use_compiled_kernels(enabled: bool = True) -> bool:
     """Fuse the full-resolution EPDiff coadjoint ``ad*_v m`` with ``torch.compile`` (the memory-bound part of a step).
 
-    On CPU without autograd a fused numba loop serves already (see :func:`_coadjoint_doubled`); this switch is for
-    the steps that autograd differentiates and for CUDA.
+    On CPU fused numba loops serve already (see :func:`_coadjoint_doubled`); this switch is for CUDA, and for CPU
+    without numba.
     The eager kernel makes about 50 passes over scalar fields per stage (each central difference, product and sum
     is its own pass); the compiled one reads ``v`` and ``m`` and writes the result in a few fused loops. Values are
     those of the eager kernel to float rounding. Each new shape / dtype / device compiles once (seconds); on CPU
@@ -117,8 +117,9 @@ def _coadjoint_functional(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
 def _coadjoint_doubled(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     """``2 ad*_v m``: every term holds one central difference, whose 1/2 the callers fold into ``K``.
 
-    Without autograd on CPU the fused loop of :mod:`._coadjoint_cpu` (numba); elsewhere the ``torch.compile``'d
-    kernel when :func:`use_compiled_kernels` asks for it, else the eager one. All give the same values to rounding.
+    On CPU the fused loops of :mod:`._coadjoint_cpu` (numba; forward and, under autograd, backward); elsewhere the
+    ``torch.compile``'d kernel when :func:`use_compiled_kernels` asks for it, else the eager one. All give the same
+    values to rounding.
     """
     fused = fused_coadjoint(v, m)
     if fused is not None:
