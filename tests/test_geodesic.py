@@ -1,6 +1,7 @@
 """Properties of the geodesic core that would break if the mathematics were wrong."""
 
 import math
+import os
 import shutil
 import warnings
 
@@ -378,6 +379,31 @@ def test_shoot_without_numba_is_the_same_geodesic(monkeypatch):
 
     v0 = smooth_field((16, 12), 2.0)
     ref = shoot(v0, METRIC, num_steps=4)
-    monkeypatch.setattr(_coadjoint_cpu, "_STATE", {"kernels": None, "failed": True})
+    monkeypatch.setattr(_coadjoint_cpu, "_STATE", {"kernels": None, "failed": True, "pool_pid": None})
     assert _coadjoint_cpu.fused_coadjoint(v0, v0) is None
     assert rel(shoot(v0, METRIC, num_steps=4), ref) < 1e-12
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_fused_coadjoint_in_a_forked_child():
+    """A process forked after the fused loop ran (a DataLoader worker) runs it too: GNU OpenMP's threading layer
+    would terminate such a child."""
+    from monai_igg.geodesic._coadjoint_cpu import fused_coadjoint
+
+    v, m = torch.randn(2, 1, 2, 16, 16)
+    expected = fused_coadjoint(v, m)
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child never returns into pytest
+        try:
+            os.close(read)
+            ok = torch.equal(fused_coadjoint(v, m), expected)
+            os.write(write, b"1" if ok else b"0")
+        finally:
+            os._exit(0)
+    os.close(write)
+    answer = os.read(read, 1)
+    os.close(read)
+    status = os.waitpid(pid, 0)[1]
+    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0, status
+    assert answer == b"1"

@@ -11,7 +11,8 @@ into ``K``; the same sums), so the two agree to rounding. Dimension ``d`` of the
 spatial axis ``d`` (MONAI ``ddf`` convention).
 
 Under autograd its backward is a second fused loop (the adjoint of a periodic central difference is minus itself):
-forward and backward together took 42 ms against 58 ms for the eager kernel's, 32 fields of 128^2, one thread.
+forward and backward together took 12.7 ms against 43.9 ms for the eager kernel's on 32 fields of 128^2, 19.2 ms
+against 44.5 ms on one 64^3 field, one thread.
 
 numba is imported on first use. Without it, or for a tensor that is not a float32 / float64 CPU tensor,
 :func:`fused_coadjoint` returns ``None`` and the caller uses the eager kernel.
@@ -19,6 +20,7 @@ numba is imported on first use. Without it, or for a tensor that is not a float3
 
 from __future__ import annotations
 
+import os
 import threading
 
 import torch
@@ -26,35 +28,40 @@ from torch.autograd.function import once_differentiable
 
 __all__ = ["fused_coadjoint"]
 
-_STATE: dict = {"kernels": None, "failed": False}
-# numba's default threading layer (workqueue) aborts the process on concurrent launches from two Python threads
-# (e.g. a thread-based data loader shooting geodesics): one launch at a time.
+_STATE: dict = {"kernels": None, "failed": False, "pool_pid": None}
+# numba's threading layers are not all safe for concurrent launches from two Python threads (e.g. a thread-based
+# data loader shooting geodesics): one launch at a time.
 _LOCK = threading.Lock()
 
 
 def _kernels():
     if _STATE["kernels"] is None and not _STATE["failed"]:
         try:
-            from ._coadjoint_kernels import coadjoint2, coadjoint3, coadjoint_backward
+            from ._coadjoint_kernels import KERNELS
         except ImportError:  # numba is a dependency, but a trimmed environment may lack it: eager then
             _STATE["failed"] = True
         else:
-            _STATE["kernels"] = {2: coadjoint2, 3: coadjoint3, "backward": coadjoint_backward}
+            _STATE["kernels"] = KERNELS
     return _STATE["kernels"]
 
 
-def _launch(kernel, *tensors: torch.Tensor) -> None:
+def _launch(dims: int, backward: bool, *tensors: torch.Tensor) -> None:
     import numba
 
+    threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+    # threaded only in the process that started numba's pool first: a forked child (a DataLoader worker) whose
+    # parent started it must not use it (see _coadjoint_kernels)
+    threaded = threads > 1 and _STATE["pool_pid"] in (None, os.getpid())
     with _LOCK:
-        # the same parallelism as torch's own kernels (torch.set_num_threads)
-        numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
-        kernel(*(t.detach().numpy() for t in tensors))
+        if threaded:
+            _STATE["pool_pid"] = os.getpid()
+            numba.set_num_threads(threads)  # the same parallelism as torch's own kernels (torch.set_num_threads)
+        _STATE["kernels"][(dims, backward, threaded)](*(t.detach().numpy() for t in tensors))
 
 
 def _forward(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
     out = torch.empty_like(v)
-    _launch(_STATE["kernels"][v.ndim - 2], v, m, out)
+    _launch(v.ndim - 2, False, v, m, out)
     return out
 
 
@@ -72,7 +79,7 @@ class _FusedCoadjoint(torch.autograd.Function):
         v, m = ctx.saved_tensors
         grad_v, grad_m = torch.empty_like(v), torch.empty_like(m)
         as_3d = (lambda t: t.unsqueeze(2)) if v.ndim == 4 else (lambda t: t)  # 2D: (B, 2, 1, H, W)
-        _launch(_STATE["kernels"]["backward"], *(as_3d(t) for t in (v, m, grad.contiguous(), grad_v, grad_m)))
+        _launch(v.ndim - 2, True, *(as_3d(t) for t in (v, m, grad.contiguous(), grad_v, grad_m)))
         return grad_v, grad_m
 
 
