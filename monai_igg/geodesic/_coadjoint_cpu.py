@@ -49,9 +49,10 @@ def _launch(dims: int, backward: bool, *tensors: torch.Tensor) -> None:
     import numba
 
     threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
-    # threaded only in the process that started numba's pool first: a forked child (a DataLoader worker) whose
-    # parent started it must not use it (see _coadjoint_kernels)
-    threaded = threads > 1 and _STATE["pool_pid"] in (None, os.getpid())
+    # threaded (also for one thread: its loops were measured 2.5x faster than the serial build's on 64^3) only in
+    # the process that started numba's pool: a child forked after that (a DataLoader worker) must not use it
+    # (see _coadjoint_kernels)
+    threaded = _STATE["pool_pid"] in (None, os.getpid())
     with _LOCK:
         if threaded:
             _STATE["pool_pid"] = os.getpid()

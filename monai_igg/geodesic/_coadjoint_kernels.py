@@ -138,9 +138,9 @@ def backward_rows(v, m, g, grad_v, grad_m, nd):
             backward_point(v, m, g, grad_v, grad_m, b, z, y, dx - 1, zp, zm, yp, ym, 0, dx - 2, nd)
 
 
-# Each kernel twice: threaded, and serial for one thread or a forked child. Serial code never starts numba's thread
-# pool: its GNU OpenMP layer terminates a forked child that uses a pool started before the fork, and launching the
-# pool costs more than a small field's loop (register at 64^2 took 2x longer with the fork-safe workqueue layer).
+# Each kernel twice: threaded, and serial for a forked child. Serial code never starts numba's thread pool, and its
+# GNU OpenMP layer terminates a forked child that uses a pool started before the fork. (The fork-safe workqueue
+# layer instead made register at 64^2 take 2x longer: its launches cost more than a small field's loop.)
 
 
 @njit(parallel=True, cache=True)
