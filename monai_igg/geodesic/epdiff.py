@@ -76,6 +76,7 @@ def use_compiled_kernels(enabled: bool = True) -> bool:
 
     On CPU fused numba loops serve already (see :func:`_coadjoint_doubled`); this switch is for CUDA, and for CPU
     without numba.
+
     The eager kernel makes about 50 passes over scalar fields per stage (each central difference, product and sum
     is its own pass); the compiled one reads ``v`` and ``m`` and writes the result in a few fused loops. Values are
     those of the eager kernel to float rounding. Each new shape / dtype / device compiles once (seconds); on CPU

@@ -129,7 +129,7 @@ def _scatter(c: torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
 def _gather(xf: torch.Tensor, modes: tuple[int, ...]) -> torch.Tensor:
     """The centred band ``(..., *modes)`` of a full ``fftn`` spectrum ``(..., *S)`` (standard order).
 
-    The unpaired ``k = -M/2`` entry of every even axis is zero (see :func:`_zero_unpaired`)."""
+    The unpaired ``k = -M/2`` entry of every even axis is zero (see :func:`_without_unpaired`)."""
     dims = len(modes)
     out = xf
     for d, m in enumerate(modes):
@@ -143,18 +143,10 @@ def _gather(xf: torch.Tensor, modes: tuple[int, ...]) -> torch.Tensor:
     return out
 
 
-def _zero_unpaired(c: torch.Tensor, modes: tuple[int, ...]) -> None:
-    """Hold the unpaired ``k = -M/2`` entry of every even axis at zero (in place): the field stays real."""
-    dims = len(modes)
-    for d, m in enumerate(modes):
-        if m % 2 == 0:
-            idx = [slice(None)] * c.ndim
-            idx[c.ndim - dims + d] = 0
-            c[tuple(idx)] = 0
-
-
 def _without_unpaired(c: torch.Tensor, modes: tuple[int, ...]) -> torch.Tensor:
-    """:func:`_zero_unpaired`, out of place and without a copy of ``c`` per axis under autograd."""
+    """``c`` with the unpaired ``k = -M/2`` entry of every even axis at zero, so that the field stays real.
+
+    Out of place, and by ``cat``: zeroing in place would cost a copy of ``c`` per axis under autograd."""
     dims = len(modes)
     for d, m in enumerate(modes):
         if m % 2 == 0:
@@ -289,8 +281,8 @@ def band_symbol(
     modes = band_modes(tuple(modes), size)
     dtype = dtype or torch.get_default_dtype()
     sym = _BandOperators.get(metric, modes, size, "spectral", torch.device(device or "cpu"), torch.float64).lsym
-    sym = sym.pow(float(exponent)).clone()
-    _zero_unpaired(sym, modes)
+    sym = sym.pow(float(exponent))
+    sym = _without_unpaired(sym, modes)
     return sym.to(device=device, dtype=dtype)
 
 
@@ -333,7 +325,7 @@ class _BandOperators:
             grads.append((theta if derivative == "spectral" else torch.sin(theta)).reshape(shape))
         lsym = (metric.alpha * lap + metric.gamma).pow(metric.power)
         mask = torch.ones(modes, dtype=torch.float64)
-        _zero_unpaired(mask, modes)
+        mask = _without_unpaired(mask, modes)
         cdtype = torch.complex128 if real_dtype == torch.float64 else torch.complex64
         self.lsym = lsym.expand(modes).to(device=device, dtype=real_dtype)
         self.ksym = (mask / lsym).to(device=device, dtype=real_dtype)

@@ -66,6 +66,7 @@ def _mix_channels(x: torch.Tensor, weight: torch.Tensor, real_weight=None) -> to
     y = torch.bmm(xr, w_real).reshape(p, b, o, 2)
     return torch.view_as_complex(y.permute(1, 2, 0, 3).reshape(b, o, *modes, 2).contiguous())
 
+
 class SpectralConv(nn.Module):
     """Global convolution parameterised by complex weights on the lowest Fourier modes.
 
