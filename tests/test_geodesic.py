@@ -11,6 +11,7 @@ import torch
 from monai_igg.geodesic import (
     FluidMetric,
     compose,
+    energy_drift,
     integrate,
     jacobian_determinant,
     register,
@@ -55,6 +56,44 @@ def test_energy_is_inner_product_and_positive(shape):
     # constant fields: L acts as gamma^power on the zero frequency
     c = torch.ones(1, len(shape), *shape, dtype=torch.float64)
     assert torch.allclose(METRIC.momentum(c), c * METRIC.gamma**METRIC.power)
+
+
+@pytest.mark.parametrize("shape", [(16, 15), (6, 7, 8)])
+def test_energy_of_rfft_is_energy(shape):
+    """Parseval on the half spectrum: even and odd last axes (the Nyquist bin counted once or absent)."""
+    v = torch.randn(3, len(shape), *shape, dtype=torch.float64)
+    vh = torch.fft.rfftn(v, dim=tuple(range(2, v.ndim)))
+    direct = (METRIC.momentum(v) * v).flatten(1).sum(1)
+    assert torch.allclose(METRIC.energy_of_rfft(vh, shape), direct, rtol=1e-10)
+
+
+@pytest.mark.parametrize("method", ["euler", "rk4"])
+def test_shoot_energy_check_uses_the_path_energies(method, monkeypatch):
+    """The drift ``shoot`` checks (taken from its spectra) is the one of the path it returns."""
+    import monai_igg.geodesic.epdiff as epdiff
+
+    seen = []
+    monkeypatch.setattr(epdiff, "_warn_energy_drift", lambda worst, *a: seen.append(worst))
+    v0 = smooth_field((24, 20), 6.0).repeat(2, 1, 1, 1) * torch.tensor([1.0, 0.5]).view(2, 1, 1, 1)
+    vs = shoot(v0.double(), METRIC, num_steps=2, method=method)
+    assert len(seen) == 1
+    expected = energy_drift(vs, METRIC)
+    assert expected > 1 + 1e-6  # two coarse steps of a fast field: the energy does drift
+    assert seen[0] == pytest.approx(expected, rel=1e-9)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16, torch.bfloat16, torch.complex64])
+def test_all_finite_finds_every_bad_value(dtype):
+    from monai_igg.geodesic._checks import all_finite
+
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        for i in range(37):
+            x = torch.randn(37, dtype=torch.float64).to(dtype)
+            assert all_finite(x)
+            x[i] = bad
+            assert not all_finite(x)
+            assert not all_finite(x.reshape(1, 37).expand(3, 37).t())  # strided view
+    assert all_finite(torch.empty(0, dtype=dtype)) and all_finite(torch.arange(5))
 
 
 @pytest.mark.parametrize("shape", SHAPES)

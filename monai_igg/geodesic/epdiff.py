@@ -29,7 +29,7 @@ from collections.abc import Sequence
 
 import torch
 
-from ._checks import EnergyDriftWarning, NonFiniteError, check_vector_field, compute_dtype
+from ._checks import EnergyDriftWarning, NonFiniteError, all_finite, check_vector_field, compute_dtype
 from ._coadjoint_cpu import fused_coadjoint
 from .differential import _wrapped_difference, jacobian_determinant, jacobian_matrix
 from .flash import _from_band, band_modes, shoot_band, to_band
@@ -182,7 +182,7 @@ def epdiff_rhs(v: torch.Tensor, metric: FluidMetric) -> torch.Tensor:
     if not isinstance(metric, FluidMetric):
         raise ValueError(f"`metric` must be a FluidMetric, got {type(metric).__name__}.")
     out = _rhs(v.to(compute_dtype(v.dtype)), metric).to(v.dtype)
-    if not bool(torch.isfinite(out).all()):
+    if not all_finite(out):
         bad = int((~torch.isfinite(out)).sum())
         raise NonFiniteError(
             f"epdiff_rhs produced {bad} non-finite values from a finite `v` (max |v| = {_max_norm(v):.4g}): "
@@ -232,6 +232,10 @@ class _FourierStep:
 
     def rhs_hat(self, v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
         return torch.fft.rfftn(_coadjoint_doubled(v, m), dim=self.dims) * self.kneg
+
+    def advance(self, vh: torch.Tensor, v: torch.Tensor, m: torch.Tensor, dt: float) -> torch.Tensor:
+        """``vh + dt * rhs_hat(v, m)`` as one pass over the spectrum (an Euler step)."""
+        return torch.addcmul(vh, torch.fft.rfftn(_coadjoint_doubled(v, m), dim=self.dims), self.kneg, value=dt)
 
     def rhs_of(self, vh: torch.Tensor) -> torch.Tensor:
         return self.rhs_hat(self.velocity(vh), self.momentum(vh))
@@ -289,19 +293,22 @@ def shoot(
         if modes is None:
             raise ValueError(f"`modes` is required for method={method!r} (Fourier modes kept per axis).")
         vs = _shoot_flash(v0.to(compute_dtype(v0.dtype)), metric, num_steps, band_modes(modes, v0.shape[2:]))
-        vs = vs.to(v0.dtype)
+        vs, energies = vs.to(v0.dtype), None
     else:
         if modes is not None:
             raise ValueError(
                 f"`modes` is only used by the band-limited methods {BAND_SHOOTING_METHODS}, "
                 f"got modes={modes!r} with method={method!r}."
             )
-        vs = _integrate_epdiff(v0.to(compute_dtype(v0.dtype)), metric, num_steps, method).to(v0.dtype)
+        vs, energies = _integrate_epdiff(v0.to(compute_dtype(v0.dtype)), metric, num_steps, method)
+        vs = vs.to(v0.dtype)
     # NaN / Inf spread through every later step (the FFTs of K mix all voxels), so a test of the
     # last step catches a divergence anywhere along the path, at the cost of one field, not T + 1.
-    if not bool(torch.isfinite(vs[:, -1]).all()):
+    if not all_finite(vs[:, -1]):
         raise _divergence_error(vs, v0, num_steps, method)
-    _warn_energy_drift(vs, metric, num_steps, method)
+    if energies is None:
+        energies = _path_energies(vs, metric)
+    _warn_energy_drift(_drift_factor(*energies), num_steps, method)
     return vs
 
 
@@ -329,9 +336,19 @@ def energy_drift(vs: torch.Tensor, metric: FluidMetric) -> float:
     over a batch of paths ``(B, T+1, D, *S)``; 1 for zero or empty paths, inf for a vanished energy."""
     if vs.shape[0] == 0:
         return 1.0
+    return _drift_factor(*_path_energies(vs, metric))
+
+
+def _path_energies(vs: torch.Tensor, metric: FluidMetric) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(E_0, E_T)`` of a batch of paths, ``(B,)`` each."""
+    if vs.shape[0] == 0:
+        return vs.new_zeros(0), vs.new_zeros(0)
     with torch.no_grad():
-        e0 = metric.energy(vs[:, 0].detach())
-        e1 = metric.energy(vs[:, -1].detach())
+        return metric.energy(vs[:, 0].detach()), metric.energy(vs[:, -1].detach())
+
+
+def _drift_factor(e0: torch.Tensor, e1: torch.Tensor) -> float:
+    """:func:`energy_drift` from the energies ``(B,)`` at both ends."""
     keep = e0 > 0  # a zero field has no energy to drift from
     if not bool(keep.any()):
         return 1.0
@@ -340,8 +357,7 @@ def energy_drift(vs: torch.Tensor, metric: FluidMetric) -> float:
     return worst if math.isfinite(worst) else math.inf
 
 
-def _warn_energy_drift(vs: torch.Tensor, metric: FluidMetric, num_steps: int, method: str) -> None:
-    worst = energy_drift(vs, metric)
+def _warn_energy_drift(worst: float, num_steps: int, method: str) -> None:
     if worst > ENERGY_DRIFT_LIMIT:
         warnings.warn(
             f"shoot({method!r}): the kinetic energy (L v, v), which EPDiff conserves, changed by a factor "
@@ -352,20 +368,25 @@ def _warn_energy_drift(vs: torch.Tensor, metric: FluidMetric, num_steps: int, me
         )
 
 
-def _integrate_epdiff(v0: torch.Tensor, metric: FluidMetric, num_steps: int, method: str) -> torch.Tensor:
-    """The time loop of :func:`shoot` on validated input; ``(B, T+1, D, *S)``."""
+def _integrate_epdiff(
+    v0: torch.Tensor, metric: FluidMetric, num_steps: int, method: str
+) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
+    """The time loop of :func:`shoot` on validated input: ``(B, T+1, D, *S)`` and, for the Fourier integrators,
+    the energies ``(E_0, E_T)`` (``(B,)`` each) from the spectra they hold anyway (None otherwise)."""
     dt = 1.0 / num_steps
     out = [v0]
     v = v0
     if v0.shape[0] == 0:  # the FFT backends reject empty batches
-        return v0.unsqueeze(1).expand(0, num_steps + 1, *v0.shape[1:]).clone()
+        return v0.unsqueeze(1).expand(0, num_steps + 1, *v0.shape[1:]).clone(), None
+    energies = None
     if method in ("euler", "rk4"):
         ops = _FourierStep(metric, v0)
         vh = torch.fft.rfftn(v0, dim=ops.dims)
+        e0 = metric.energy_of_rfft(vh.detach(), ops.shape)
         m = ops.momentum(vh)
         for step in range(num_steps):
             if method == "euler":
-                vh = torch.add(vh, ops.rhs_hat(v, m), alpha=dt)
+                vh = ops.advance(vh, v, m, dt)
             else:
                 # accumulated as the stages come, so that a step holds a few spectra, not four
                 k = ops.rhs_hat(v, m)
@@ -380,6 +401,8 @@ def _integrate_epdiff(v0: torch.Tensor, metric: FluidMetric, num_steps: int, met
             if step < num_steps - 1:
                 m = ops.momentum(vh)
             out.append(v)
+        # the drift check's energies by Parseval from the spectra at both ends: two FFTs fewer per shoot
+        energies = (e0, metric.energy_of_rfft(vh.detach(), ops.shape))
     else:
         grid = _identity_grid(tuple(v0.shape[2:]), v0.device, v0.dtype).unsqueeze(0)
         m0 = metric.apply(v0, 1.0)
@@ -393,4 +416,4 @@ def _integrate_epdiff(v0: torch.Tensor, metric: FluidMetric, num_steps: int, met
             psi = back + sample_periodic(psi, grid + back)
             v = metric.apply(_transport_momentum(m0, psi, grid), -1.0)
             out.append(v)
-    return torch.stack(out, dim=1)
+    return torch.stack(out, dim=1), energies

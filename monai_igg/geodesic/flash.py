@@ -25,7 +25,7 @@ from collections.abc import Sequence
 
 import torch
 
-from ._checks import NonFiniteError, check_vector_field, compute_dtype
+from ._checks import NonFiniteError, all_finite, check_vector_field, compute_dtype
 from .metric import FluidMetric
 
 __all__ = [
@@ -186,7 +186,7 @@ def check_band(vh: torch.Tensor, name: str, spatial_shape: Sequence[int] | None 
             raise ValueError(
                 f"`{name}` has modes {tuple(vh.shape[2:])}, more than the grid `spatial_shape` {spatial_shape}."
             )
-    if not bool(torch.isfinite(torch.view_as_real(vh)).all()):
+    if not all_finite(vh):
         raise ValueError(f"`{name}` contains non-finite values; shape {tuple(vh.shape)}.")
     return vh.ndim - 2
 
@@ -439,7 +439,7 @@ def shoot_band(
     vh = _without_unpaired(vh, modes)
     ops = _BandOperators.get(metric, modes, size, derivative, vh.device, vh.real.dtype)
     cs = _integrate_band(vh, ops, num_steps, integrator)
-    if not bool(torch.isfinite(torch.view_as_real(cs)).all()):
+    if not all_finite(cs):
         finite = torch.isfinite(torch.view_as_real(cs.detach())).flatten(2).all(2).all(0)
         first = int((~finite).nonzero()[0, 0])
         raise NonFiniteError(

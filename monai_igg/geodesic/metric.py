@@ -181,12 +181,25 @@ class FluidMetric:
             return v.new_zeros(0, dtype=work)
         v = v.to(work)
         spatial = tuple(v.shape[2:])
-        dims = tuple(range(2, v.ndim))
-        vh = torch.fft.rfftn(v, dim=dims)
-        sym = self.symbol(spatial, 1.0, device=v.device, dtype=work)
+        vh = torch.fft.rfftn(v, dim=tuple(range(2, v.ndim)))
+        return self.energy_of_rfft(vh, spatial)
+
+    def energy_of_rfft(self, vh: torch.Tensor, spatial_shape: Sequence[int]) -> torch.Tensor:
+        """:meth:`energy` of a field given by its real FFT ``vh = rfftn(v)`` (Parseval, no transform).
+
+        Args:
+            vh: complex ``(B, D, *S[:-1], S[-1] // 2 + 1)``.
+            spatial_shape: ``S``.
+
+        Returns:
+            tensor ``(B,)`` in ``vh``'s real dtype.
+        """
+        spatial = tuple(int(n) for n in spatial_shape)
+        work = vh.real.dtype
+        sym = self.symbol(spatial, 1.0, device=vh.device, dtype=work)
         # rfft keeps half of the last axis: interior frequencies stand for two conjugate terms.
         n_last = spatial[-1]
-        weight = torch.full((n_last // 2 + 1,), 2.0, dtype=work, device=v.device)
+        weight = torch.full((n_last // 2 + 1,), 2.0, dtype=work, device=vh.device)
         weight[0] = 1.0
         if n_last % 2 == 0:
             weight[-1] = 1.0

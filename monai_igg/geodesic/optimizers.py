@@ -28,6 +28,8 @@ from collections.abc import Callable
 import torch
 from tqdm.auto import tqdm
 
+from ._checks import all_finite
+
 __all__ = ["TrialRejected", "Diverged", "OptimisationTrace", "minimize_lbfgs", "minimize_adam"]
 
 # Energy reported for a rejected trial, in units of the starting energy: far above any accepted point,
@@ -71,7 +73,7 @@ def _evaluate(energy: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, i
     if not math.isfinite(value):
         raise Diverged(iteration, "energy")
     loss.backward()
-    if not bool(torch.isfinite(x.grad).all()):
+    if not all_finite(x.grad):
         raise Diverged(iteration, "gradient")
     return loss, value
 
