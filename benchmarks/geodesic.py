@@ -3,8 +3,9 @@
 For each case (2D 128^2 batch 32, 3D 64^3 batch 1, 3D 128^3 batch 1) and each shooting method
 this prints: ms per ``shoot`` (10 steps), ms per step, the step time divided by the time of
 one bare ``rfftn`` + ``irfftn`` round trip of the same field (measured in the same process),
-ms per ``integrate``, and the peak resident memory of the case (each case runs in its own
-subprocess, so ``ru_maxrss`` is that case's peak; on CUDA ``max_memory_allocated``).
+ms per ``integrate``, ``sample_periodic`` (the interpolation of the flow and the warp) by the fused CPU loop against
+the ``grid_sample`` path (forward, and forward + backward), and the peak resident memory of the case (each case
+runs in its own subprocess, so ``ru_maxrss`` is that case's peak; on CUDA ``max_memory_allocated``).
 
 Band-limited shooting (``method="flash"``) is timed for each ``--modes``: the whole ``shoot`` (band
 RK4 plus the one upsampling of all T + 1 steps) and ``shoot_band`` alone (staying in the band), as
@@ -119,11 +120,43 @@ def _run_case(name, device_name, repeats, steps, threads, modes_list, queue, com
         out["integrate_ms"] = _timeit(lambda: integrate(vs), device, repeats)
         out["integrate_step_over_fft"] = out["integrate_ms"] / steps / out["fft_ms"]
         out["field_mb"] = v0.numel() * v0.element_size() / 2**20
+    out["sampling"] = _sampling(v0, device, repeats)
     if device.type == "cuda":
         out["peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
     else:
         out["peak_mb"] = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
     queue.put(out)
+
+
+def _sampling(v0, device, repeats):
+    """``sample_periodic`` of ``v0`` at ``id + v0``: the fused CPU loop against the grid_sample path, forward and
+    forward + backward (both inputs), in ms; on CUDA only the grid_sample path exists."""
+    import torch
+
+    import monai_igg.geodesic.interpolation as interpolation
+    from monai_igg.geodesic.interpolation import _identity_grid, sample_periodic
+
+    coords = _identity_grid(tuple(v0.shape[2:]), v0.device, v0.dtype).unsqueeze(0) + v0
+
+    def forward():
+        with torch.no_grad():
+            sample_periodic(v0, coords)
+
+    def both():
+        f, c = v0.clone().requires_grad_(True), coords.clone().requires_grad_(True)
+        sample_periodic(f, c).sum().backward()
+
+    fused = interpolation.fused_sample_periodic
+    res = {}
+    for name, fn in (("grid_sample", lambda f, c: None), ("fused", fused)):
+        if name == "fused" and device.type != "cpu":
+            continue
+        interpolation.fused_sample_periodic = fn
+        try:
+            res[name] = {"forward_ms": _timeit(forward, device, repeats), "backward_ms": _timeit(both, device, repeats)}
+        finally:
+            interpolation.fused_sample_periodic = fused
+    return res
 
 
 def main(argv=None):
@@ -166,6 +199,13 @@ def main(argv=None):
                 print(f"  {m + ' (c)':<11}{r['shoot_ms']:>10.1f}{r['step_ms']:>10.2f}{r['step_over_fft']:>10.2f}"
                       f"   {note}, rel. difference {r['error']:.1e}")
         print(f"  integrate {res['integrate_ms']:>11.1f} ms   per step / FFT {res['integrate_step_over_fft']:.2f}")
+        sp = res["sampling"]
+        for name, r in sp.items():
+            ratio = "" if name == "grid_sample" else (
+                f"   x grid_sample {sp['grid_sample']['forward_ms'] / r['forward_ms']:.1f} / "
+                f"{sp['grid_sample']['backward_ms'] / r['backward_ms']:.1f}")
+            print(f"  sample_periodic ({name:<11}) {r['forward_ms']:7.2f} ms, with backward {r['backward_ms']:7.2f} ms"
+                  + ratio)
         print(
             f"  {'flash':<7}{'modes':>6}{'shoot ms':>10}{'step/FFT':>10}{'band step/FFT':>15}"
             f"{'x RK4':>8}{'x RK4 band':>12}{'err t=1':>10}{'err band v0':>13}"

@@ -418,7 +418,7 @@ def test_shoot_without_numba_is_the_same_geodesic(monkeypatch):
 
     v0 = smooth_field((16, 12), 2.0)
     ref = shoot(v0, METRIC, num_steps=4)
-    monkeypatch.setattr(_coadjoint_cpu, "_STATE", {"kernels": None, "failed": True, "pool_pid": None})
+    monkeypatch.setattr(_coadjoint_cpu, "_STATE", {"kernels": None, "failed": True})
     assert _coadjoint_cpu.fused_coadjoint(v0, v0) is None
     assert rel(shoot(v0, METRIC, num_steps=4), ref) < 1e-12
 
@@ -446,3 +446,148 @@ def test_fused_coadjoint_in_a_forked_child():
     status = os.waitpid(pid, 0)[1]
     assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0, status
     assert answer == b"1"
+
+
+def _grid_sample_path(field, coords):
+    """sample_periodic by grid_sample (the path without the fused loop)."""
+    import monai_igg.geodesic.interpolation as interpolation
+
+    fused = interpolation.fused_sample_periodic
+    interpolation.fused_sample_periodic = lambda f, c: None
+    try:
+        return interpolation.sample_periodic(field, coords)
+    finally:
+        interpolation.fused_sample_periodic = fused
+
+
+def _off_grid_coords(shape, batch, spread, dtype, seed=0):
+    from monai_igg.geodesic.interpolation import _identity_grid
+
+    g = torch.Generator().manual_seed(seed)
+    noise = torch.randn(batch, len(shape), *shape, generator=g, dtype=torch.float64).to(dtype)
+    return _identity_grid(shape, None, dtype).unsqueeze(0) + spread * noise
+
+
+@pytest.mark.parametrize("shape", [(9, 7), (5, 6, 7)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fused_sampling_is_grid_sample(shape, dtype):
+    """Values of the fused periodic interpolation equal grid_sample's on the padded field, for coordinates far
+    outside the grid (both signs) and an output grid of another shape; gradients too."""
+    from monai_igg.geodesic._sampling_cpu import fused_sample_periodic
+
+    field = torch.randn(2, 3, *shape, dtype=torch.float64).to(dtype)
+    coords = _off_grid_coords(shape, 2, 5.0, dtype)
+    for c in (coords, coords[..., :4].contiguous()):
+        out = fused_sample_periodic(field, c)
+        assert out is not None and out.shape == (2, 3, *c.shape[2:])
+        torch.testing.assert_close(out, _grid_sample_path(field, c), atol=20 * torch.finfo(dtype).eps, rtol=0)
+    f = field.double().requires_grad_(True)
+    c = coords.double().requires_grad_(True)
+    w = torch.randn(2, 3, *shape, dtype=torch.float64)
+    fused = torch.autograd.grad((fused_sample_periodic(f, c) * w).sum(), (f, c))
+    reference = torch.autograd.grad((_grid_sample_path(f, c) * w).sum(), (f, c))
+    for a, b in zip(fused, reference):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-10)
+    # one input without gradient: the other's is the same
+    assert torch.equal(torch.autograd.grad((fused_sample_periodic(f.detach(), c) * w).sum(), c)[0], fused[1])
+    assert torch.equal(torch.autograd.grad((fused_sample_periodic(f, c.detach()) * w).sum(), f)[0], fused[0])
+
+
+@pytest.mark.parametrize("shape", [(6, 7), (4, 5, 6)])
+def test_fused_sampling_gradient_on_grid_lines_is_the_central_difference(shape):
+    """At the identity every coordinate lies on grid lines, where the interpolant has a kink: its coordinate
+    gradient is the mean of both sides (gradcheck's finite differences agree), i.e. the central difference."""
+    from monai_igg.geodesic._sampling_cpu import fused_sample_periodic
+    from monai_igg.geodesic.interpolation import _identity_grid
+
+    d = len(shape)
+    field = torch.randn(2, 2, *shape, dtype=torch.float64)
+    coords = _identity_grid(shape, None, torch.float64).unsqueeze(0).repeat(2, *[1] * (d + 1))
+    coords[:, 0, 0] += 0.3  # one slab off the grid lines
+    coords.requires_grad_(True)
+    grad = torch.autograd.grad(fused_sample_periodic(field, coords).sum(), coords)[0]
+    central = torch.stack([(field.roll(-1, 2 + a) - field.roll(1, 2 + a)).sum(1) / 2 for a in range(d)], 1)
+    torch.testing.assert_close(grad[:, :, 1:], central[:, :, 1:], atol=1e-14, rtol=0)
+    assert torch.autograd.gradcheck(lambda c: fused_sample_periodic(field, c), (coords,))
+    f = field.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x, c: fused_sample_periodic(x, c), (f, _off_grid_coords(shape, 2, 3.0,
+                                    torch.float64).requires_grad_(True)))
+
+
+def test_fused_sampling_leaves_bad_coordinates_to_grid_sample():
+    """NaN, Inf and coordinates too large for an integer index take the grid_sample path, unchanged."""
+    from monai_igg.geodesic._sampling_cpu import fused_sample_periodic
+    from monai_igg.geodesic.interpolation import sample_periodic
+
+    field = torch.randn(1, 2, 8, 8)
+    for bad in (float("nan"), float("inf"), -float("inf"), 1e20):
+        coords = _off_grid_coords((8, 8), 1, 1.0, torch.float32)
+        coords[0, 1, 3, 3] = bad
+        assert fused_sample_periodic(field, coords) is None
+        assert torch.equal(sample_periodic(field, coords), _grid_sample_path(field, coords))
+    # mixed dtypes are not its business either
+    assert fused_sample_periodic(field.double(), _off_grid_coords((8, 8), 1, 1.0, torch.float32)) is None
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_fused_sampling_in_a_forked_child():
+    """A child forked after numba's pool started (the pool does not survive a fork) runs the serial build: the same
+    values and gradients to the bit, so that a training resumed in another process repeats the same arithmetic."""
+    from monai_igg.geodesic._sampling_cpu import fused_sample_periodic
+
+    field = torch.randn(2, 2, 16, 16).requires_grad_(True)
+    coords = _off_grid_coords((16, 16), 2, 2.0, torch.float32).requires_grad_(True)
+    expected = fused_sample_periodic(field, coords)  # the parent runs the threaded build: its pool started
+    grads = torch.autograd.grad(expected.square().sum(), (field, coords))
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child never returns into pytest
+        try:
+            os.close(read)
+            out = fused_sample_periodic(field, coords)
+            ok = torch.equal(out, expected)
+            ok = ok and all(torch.equal(a, b) for a, b in
+                            zip(torch.autograd.grad(out.square().sum(), (field, coords)), grads))
+            os.write(write, b"1" if ok else b"0")
+        finally:
+            os._exit(0)
+    os.close(write)
+    answer = os.read(read, 1)
+    os.close(read)
+    status = os.waitpid(pid, 0)[1]
+    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0, status
+    assert answer == b"1"
+
+
+def test_integrate_without_numba_is_the_same_flow(monkeypatch):
+    """Without numba the flow is integrated by grid_sample, to rounding the same."""
+    from monai_igg.geodesic import _sampling_cpu
+
+    vs = shoot(smooth_field((16, 12), 2.0), METRIC, num_steps=4)
+    ref = integrate(vs)
+    monkeypatch.setattr(_sampling_cpu, "_STATE", {"kernels": None, "failed": True})
+    assert _sampling_cpu.fused_sample_periodic(vs[:, 0], vs[:, 0]) is None
+    for a, b in zip(integrate(vs), ref):
+        assert rel(a, b) < 1e-12
+
+
+def test_fused_kernels_keep_torch_thread_count():
+    """numba's OpenMP pool sets the OpenMP thread count that torch shares when it starts: a process at
+    ``torch.set_num_threads(1)`` ran at 2 threads after its first fused launch (in a fresh process, where the pool
+    starts)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import torch\n"
+        "torch.set_num_threads(1)\n"
+        "from monai_igg.geodesic._coadjoint_cpu import fused_coadjoint\n"
+        "from monai_igg.geodesic._sampling_cpu import fused_sample_periodic\n"
+        "v = torch.randn(1, 2, 8, 8)\n"
+        "assert fused_coadjoint(v, v) is not None and fused_sample_periodic(v, v.abs()) is not None\n"
+        "print(torch.get_num_threads())\n"
+    )
+    env = {**os.environ, "NUMBA_NUM_THREADS": "2", "OMP_NUM_THREADS": "2"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-1] == "1"

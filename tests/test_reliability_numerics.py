@@ -202,7 +202,7 @@ CLI_PROBES = {
     "out_is_a_file": (["--out-is-file"], "error", "is not a directory"),
     "write_fails_midway": (["--fail-png"], "error", "disk full"),
     "folding": (["--alpha", ".01", "--power", "1", "--sigma", ".001", "--method", "lagrangian", "--num-steps", "5",
-                 "--max-iter", "40", "--lr", "0.2"], "warning", "folded"),
+                 "--max-iter", "40", "--lr", "0.4"], "warning", "folded"),
     "defaults": ([], "supported", None),
 }
 

@@ -20,18 +20,14 @@ numba is imported on first use. Without it, or for a tensor that is not a float3
 
 from __future__ import annotations
 
-import os
-import threading
-
 import torch
 from torch.autograd.function import once_differentiable
 
+from ._numba_pool import launch
+
 __all__ = ["fused_coadjoint"]
 
-_STATE: dict = {"kernels": None, "failed": False, "pool_pid": None}
-# numba's threading layers are not all safe for concurrent launches from two Python threads (e.g. a thread-based
-# data loader shooting geodesics): one launch at a time.
-_LOCK = threading.Lock()
+_STATE: dict = {"kernels": None, "failed": False}
 
 
 def _kernels():
@@ -46,18 +42,7 @@ def _kernels():
 
 
 def _launch(dims: int, backward: bool, *tensors: torch.Tensor) -> None:
-    import numba
-
-    threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
-    # threaded (also for one thread: its loops were measured 2.5x faster than the serial build's on 64^3) only in
-    # the process that started numba's pool: a child forked after that (a DataLoader worker) must not use it
-    # (see _coadjoint_kernels)
-    threaded = _STATE["pool_pid"] in (None, os.getpid())
-    with _LOCK:
-        if threaded:
-            _STATE["pool_pid"] = os.getpid()
-            numba.set_num_threads(threads)  # the same parallelism as torch's own kernels (torch.set_num_threads)
-        _STATE["kernels"][(dims, backward, threaded)](*(t.detach().numpy() for t in tensors))
+    launch(_STATE["kernels"], (dims, backward), *tensors)
 
 
 def _forward(v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:

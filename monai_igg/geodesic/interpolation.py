@@ -3,7 +3,9 @@
 ``torch.nn.functional.grid_sample`` has no wrap-around padding, so coordinates are reduced
 modulo the grid size and the field is padded circularly by one voxel on the high side of every
 axis; linear interpolation between voxel ``N-1`` and its periodic neighbour ``0`` is then
-exactly what ``grid_sample(align_corners=True)`` computes on the padded grid.
+exactly what ``grid_sample(align_corners=True)`` computes on the padded grid. On CPU (float32 /
+float64) linear interpolation runs as one fused loop instead (:mod:`._sampling_cpu`), with the
+same values to rounding.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from ._checks import check_image, check_vector_field
+from ._sampling_cpu import fused_sample_periodic
 
 __all__ = ["warp", "compose", "sample_periodic"]
 
@@ -36,6 +39,10 @@ def sample_periodic(field: torch.Tensor, coords: torch.Tensor, mode: str = "bili
     """
     if mode not in _MODES:
         raise ValueError(f"`mode` must be one of {_MODES}, got {mode!r}.")
+    if mode == "bilinear":
+        fused = fused_sample_periodic(field, coords)  # CPU: one fused loop, forward and backward
+        if fused is not None:
+            return fused
     dims = coords.shape[1]
     spatial = field.shape[2:]
     sizes = torch.tensor(spatial, device=coords.device, dtype=coords.dtype).reshape(1, dims, *([1] * dims))
