@@ -44,7 +44,7 @@ CASES = {
     "2d64": (2, 64),
     "2d128": (2, 128),
     "3d64": (3, 64),
-    "mni3d": (3, None),  # the shipped 2 mm grid
+    "mni3d": (3, 104),  # the shipped 2 mm grid, 104^3
     "bspline": (2, (257, 221)),
 }
 

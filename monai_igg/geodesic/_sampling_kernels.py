@@ -12,6 +12,7 @@ from numba import njit, prange
 
 __all__ = ["KERNELS"]
 
+
 @njit(inline="always")
 def cell(y, n):
     """Lower corner (wrapped into [0, n)), upper corner and weight of the upper corner of coordinate ``y``."""
