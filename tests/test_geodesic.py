@@ -423,6 +423,24 @@ def test_shoot_without_numba_is_the_same_geodesic(monkeypatch):
     assert rel(shoot(v0, METRIC, num_steps=4), ref) < 1e-12
 
 
+def _true_in_a_forked_child(check) -> bool:
+    """Run ``check()`` in a forked child (it never returns into pytest); whether it exited cleanly with True."""
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        try:
+            os.close(read)
+            os.write(write, b"1" if check() else b"0")
+        finally:
+            os._exit(0)
+    os.close(write)
+    answer = os.read(read, 1)
+    os.close(read)
+    status = os.waitpid(pid, 0)[1]
+    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0, status
+    return answer == b"1"
+
+
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
 def test_fused_coadjoint_in_a_forked_child():
     """A process forked after the fused loop ran (a DataLoader worker) runs it too: GNU OpenMP's threading layer
@@ -431,21 +449,7 @@ def test_fused_coadjoint_in_a_forked_child():
 
     v, m = torch.randn(2, 1, 2, 16, 16)
     expected = fused_coadjoint(v, m)
-    read, write = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # the child never returns into pytest
-        try:
-            os.close(read)
-            ok = torch.equal(fused_coadjoint(v, m), expected)
-            os.write(write, b"1" if ok else b"0")
-        finally:
-            os._exit(0)
-    os.close(write)
-    answer = os.read(read, 1)
-    os.close(read)
-    status = os.waitpid(pid, 0)[1]
-    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0, status
-    assert answer == b"1"
+    assert _true_in_a_forked_child(lambda: torch.equal(fused_coadjoint(v, m), expected))
 
 
 def _grid_sample_path(field, coords):
@@ -539,24 +543,13 @@ def test_fused_sampling_in_a_forked_child():
     coords = _off_grid_coords((16, 16), 2, 2.0, torch.float32).requires_grad_(True)
     expected = fused_sample_periodic(field, coords)  # the parent runs the threaded build: its pool started
     grads = torch.autograd.grad(expected.square().sum(), (field, coords))
-    read, write = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # the child never returns into pytest
-        try:
-            os.close(read)
-            out = fused_sample_periodic(field, coords)
-            ok = torch.equal(out, expected)
-            ok = ok and all(torch.equal(a, b) for a, b in
-                            zip(torch.autograd.grad(out.square().sum(), (field, coords)), grads))
-            os.write(write, b"1" if ok else b"0")
-        finally:
-            os._exit(0)
-    os.close(write)
-    answer = os.read(read, 1)
-    os.close(read)
-    status = os.waitpid(pid, 0)[1]
-    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0, status
-    assert answer == b"1"
+
+    def same():
+        out = fused_sample_periodic(field, coords)
+        return torch.equal(out, expected) and all(
+            torch.equal(a, b) for a, b in zip(torch.autograd.grad(out.square().sum(), (field, coords)), grads))
+
+    assert _true_in_a_forked_child(same)
 
 
 def test_integrate_without_numba_is_the_same_flow(monkeypatch):
