@@ -584,3 +584,12 @@ def test_fused_kernels_keep_torch_thread_count():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split()[-1] == "1"
+
+
+@pytest.mark.parametrize("forward", [True, False])
+def test_integrate_last_only_keeps_no_history_and_the_same_maps(forward):
+    vs = shoot(smooth_field((20, 17), 2.0, batch=2), METRIC, num_steps=5)
+    phi, phi_inv = integrate(vs, forward=forward)
+    phi_l, phi_inv_l = integrate(vs, forward=forward, last_only=True)
+    assert phi_inv_l.shape == (2, 1, 2, 20, 17) and torch.equal(phi_inv_l, phi_inv[:, -1:])
+    assert (phi_l is None) == (not forward) and (phi_l is None or torch.equal(phi_l, phi[:, -1:]))

@@ -91,9 +91,7 @@ def integrate(
         def at(k: int) -> torch.Tensor:
             return velocities[:, k] if scale is None else fourier_downsample(velocities[:, k], grid) * scale
 
-    phi, phi_inv = _integrate(at, velocities.shape[1], forward)
-    if last_only:
-        phi, phi_inv = (None if phi is None else phi[:, -1:]), phi_inv[:, -1:]
+    phi, phi_inv = _integrate(at, velocities.shape[1], forward, history=not last_only)
     if grid == size:
         return phi, phi_inv
     return (None if phi is None else _to_image_grid(phi, size, scale)), _to_image_grid(phi_inv, size, scale)
@@ -129,8 +127,11 @@ def _to_image_grid(u: torch.Tensor, size: tuple[int, ...], scale: torch.Tensor) 
     return up.reshape(b, t, *up.shape[1:])
 
 
-def _integrate(at, num_points: int, forward: bool = True) -> tuple[torch.Tensor | None, torch.Tensor]:
-    """The time loop of :func:`integrate`; ``at(k)`` gives the full-resolution ``v_{t_k}`` ``(B, D, *S)``."""
+def _integrate(
+    at, num_points: int, forward: bool = True, history: bool = True
+) -> tuple[torch.Tensor | None, torch.Tensor]:
+    """The time loop of :func:`integrate`; ``at(k)`` gives the full-resolution ``v_{t_k}`` ``(B, D, *S)``. Without
+    ``history`` only the maps at ``t = 1`` are returned, ``(B, 1, D, *S)`` (no stack of every step)."""
     num_steps = num_points - 1
     dt = 1.0 / num_steps
     v0 = at(0)
@@ -157,4 +158,6 @@ def _integrate(at, num_points: int, forward: bool = True) -> tuple[torch.Tensor 
         if forward:
             phis.append(u)
         phis_inv.append(u_inv)
+        if not history:
+            phis, phis_inv = phis[-1:], phis_inv[-1:]
     return (torch.stack(phis, dim=1) if forward else None), torch.stack(phis_inv, dim=1)

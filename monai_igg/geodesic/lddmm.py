@@ -185,7 +185,9 @@ def registration_energy(
     elif checkpoint:
         u_inv = _final_inverse_checkpointed(v0, metric, num_steps, method, int(checkpoint))
     else:
-        u_inv = integrate(shoot(v0, metric, num_steps=num_steps, method=method))[1][:, -1]
+        # phi_1^-1 alone: the forward map would cost half of the flow and is not used
+        vs = shoot(v0, metric, num_steps=num_steps, method=method)
+        u_inv = integrate(vs, forward=False, last_only=True)[1][:, -1]
     warped = warp(source, u_inv)
     image_error = (warped - target).square().flatten(1).sum(1)
     prior = metric.energy(v0)
