@@ -255,3 +255,39 @@ def test_flash_register_recovers_the_geodesic_like_rk4():
     # the same solution within a few percent of the displacement
     diff = float((res.phi_inv[:, -1] - ref.phi_inv[:, -1]).norm() / ref.phi_inv[:, -1].norm())
     assert diff < 0.05, diff
+
+
+def test_fft_size():
+    from monai_igg.geodesic.registration_schedule import fft_size
+
+    assert fft_size(257, 8) == 264 and fft_size(221, 8) == 224 and fft_size(64) == 64 and fft_size(13) == 14
+    assert fft_size(29, 4) == 32 and fft_size(1) == 1
+    with pytest.raises(ValueError, match="fft_size"):
+        fft_size(0)
+
+
+def test_fft_pad_registers_on_a_fast_grid_and_crops_back():
+    """A prime-sized pair: the fields come back on its grid, as good as without the padding; a grid that is already
+    FFT-friendly is registered exactly as without the option."""
+    from monai_igg.data import demo_pair
+
+    # an image with a background margin, as the periodic model needs (a synthetic texture that fills its torus
+    # would not survive the padding)
+    pair = demo_pair(spatial_dims=2, size=(29, 23), max_displacement=1.5)
+    src, tgt = pair["source"].as_tensor()[None].float(), pair["target"].as_tensor()[None].float()
+    plain = register(src, tgt, METRIC, sigma=0.01, max_iter=30)
+    padded = register(src, tgt, METRIC, sigma=0.01, max_iter=30, fft_pad=True)
+    for name in ("v0", "warped", "detjac"):
+        assert getattr(padded, name).shape == getattr(plain, name).shape, name
+    for name in ("velocities", "phi", "phi_inv"):  # its own number of steps (the CFL rule of its v0)
+        assert getattr(padded, name).shape == (1, padded.num_steps + 1, 2, 29, 23), name
+    residual = lambda r: float((r.warped - tgt).norm() / (src - tgt).norm())  # noqa: E731
+    assert residual(padded) < 1.2 * residual(plain) and residual(padded) < 0.5
+    assert float(padded.detjac.min()) > 0
+    assert padded.modes != plain.modes  # its unknown lived on the padded grid
+    src, tgt, _ = _pair((24, 24), 2.0)
+    a = register(src, tgt, METRIC, sigma=0.01, max_iter=10)
+    b = register(src, tgt, METRIC, sigma=0.01, max_iter=10, fft_pad=True)
+    assert torch.equal(a.v0, b.v0) and torch.equal(a.warped, b.warped)
+    with pytest.raises(ValueError, match="v0_init"):
+        register(src[..., :23], tgt[..., :23], METRIC, v0_init=torch.zeros(1, 2, 24, 24), fft_pad=True)

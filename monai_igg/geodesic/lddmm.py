@@ -42,7 +42,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 import torch.nn.functional as F
@@ -66,6 +66,7 @@ from .registration_schedule import (
     check_modes,
     default_levels,
     default_metric,
+    fft_size,
     level_metric,
     level_modes,
     level_shapes,
@@ -194,6 +195,31 @@ def registration_energy(
     return prior + image_error / sigma**2, prior, image_error
 
 
+def _register_padded(source, target, v0_init, levels, kwargs: dict) -> RegistrationResult:
+    """:func:`register` ``(fft_pad=True)``: on the grid padded to :func:`fft_size`, the fields cropped back."""
+    spatial = tuple(int(n) for n in source.shape[2:])
+    lv = default_levels(spatial) if levels is None else levels
+    multiple = 2 ** (lv - 1) if isinstance(lv, int) and not isinstance(lv, bool) and lv >= 1 else 1
+    padded = tuple(fft_size(n, multiple) for n in spatial)
+    if padded == spatial:
+        return register(source, target, v0_init=v0_init, levels=levels, **kwargs)
+    pad: list[int] = []
+    for n, m in reversed(list(zip(spatial, padded))):  # F.pad lists the last axis first
+        pad += [0, m - n]
+    work = compute_dtype(source.dtype) if source.is_floating_point() else torch.float32
+    src, tgt = (F.pad(x.to(work), pad, mode="replicate") for x in (source, target))
+    if v0_init is not None:
+        expected = (source.shape[0], len(spatial), *spatial)
+        if not isinstance(v0_init, torch.Tensor) or tuple(v0_init.shape) != expected:
+            shape = tuple(v0_init.shape) if isinstance(v0_init, torch.Tensor) else type(v0_init).__name__
+            raise ValueError(f"`v0_init` must have shape {expected} (the images' grid), got {shape}.")
+    init = None if v0_init is None else F.pad(v0_init, pad)
+    res = register(src, tgt, v0_init=init, levels=levels, **kwargs)
+    crop = (..., *(slice(0, n) for n in spatial))
+    fields = {k: getattr(res, k)[crop].contiguous() for k in ("v0", "velocities", "phi", "phi_inv", "warped", "detjac")}
+    return replace(res, **fields)
+
+
 def flow_grid(modes: Sequence[int], spatial_shape: Sequence[int]) -> tuple[int, ...]:
     """The grid on which ``method="flash"`` integrates a band's flow: twice the modes per axis (even, so that the
     band stays below its Nyquist frequency), at most the image grid."""
@@ -245,6 +271,7 @@ def register(
     max_steps: int = MAX_STEPS,
     fold_retries: int = 2,
     checkpoint: bool | int | None = None,
+    fft_pad: bool = False,
 ) -> RegistrationResult:
     """LDDMM registration by geodesic shooting for a batch of pairs (see the module docstring).
 
@@ -279,6 +306,12 @@ def register(
             ``num_steps`` is None) and a 4x ``alpha`` (when ``metric`` is None); 0 returns it as it is.
         checkpoint: shoot under activation checkpointing: True (blocks of ``ceil(sqrt(T))`` steps), an
             int (the block length) or False; None: when the grid has >= 2^20 voxels.
+        fft_pad: pad the grid at its high end (the border replicated; ``v0_init`` with zeros) to a size whose FFTs
+            are fast (:func:`~monai_igg.geodesic.registration_schedule.fft_size`, a multiple of
+            ``2^(levels - 1)``), register there and crop every field back to ``S``. Sizes with large prime factors
+            make every FFT slow: a 257 x 221 slice took 3.3 s instead of 7.2 s, with the residual 0.289 instead
+            of 0.284. The result is the geodesic of the padded torus: ``energy`` and ``image_error`` include the
+            margin, and ``shoot(result.v0)`` on ``S`` is not the same path.
 
     Returns:
         :class:`RegistrationResult` (tensors detached; fields in the dtype of ``source``, float32 for
@@ -305,6 +338,11 @@ def register(
         raise ValueError(f"`source` {tuple(source.shape)} and `target` {tuple(target.shape)} must have the same shape.")
     check_finite(source, "source")
     check_finite(target, "target")
+    if fft_pad:
+        return _register_padded(source, target, v0_init, levels, dict(
+            metric=metric, num_steps=num_steps, sigma=sigma, max_iter=max_iter, method=method, lr=lr, tol=tol,
+            patience=patience, progress=progress, optimizer=optimizer, modes=modes, courant=courant,
+            max_steps=max_steps, fold_retries=fold_retries, checkpoint=checkpoint))
     check_positive(sigma, "sigma")
     if metric is not None and not isinstance(metric, FluidMetric):
         raise ValueError(f"`metric` must be a FluidMetric or None, got {type(metric).__name__}.")

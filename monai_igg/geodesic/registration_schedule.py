@@ -33,6 +33,7 @@ __all__ = [
     "cfl_num_steps",
     "default_metric",
     "default_levels",
+    "fft_size",
     "level_shapes",
     "level_metric",
     "default_modes",
@@ -130,6 +131,27 @@ def default_levels(spatial_shape: Sequence[int], min_size: int = 32, max_levels:
     if smallest < 2 * min_size:
         return 1
     return int(min(max_levels, 1 + math.floor(math.log2(smallest / min_size))))
+
+
+def fft_size(n: int, multiple: int = 1, largest_factor: int = 11) -> int:
+    """The smallest size ``>= n`` that is a multiple of ``multiple`` and has no prime factor above
+    ``largest_factor`` (FFTs of such sizes are fast: at 257 x 221 an ``rfftn`` took 7x as long as at 264 x 224).
+
+    Raises:
+        ValueError: ``n``, ``multiple`` or ``largest_factor`` below 1 (2 for ``largest_factor``).
+    """
+    if n < 1 or multiple < 1 or largest_factor < 2:
+        raise ValueError(f"fft_size needs n >= 1, multiple >= 1, largest_factor >= 2; got {n}, {multiple}, "
+                         f"{largest_factor}.")
+    m = -(-int(n) // int(multiple)) * int(multiple)
+    while True:
+        rest = m
+        for p in range(2, int(largest_factor) + 1):
+            while rest % p == 0:
+                rest //= p
+        if rest == 1:
+            return m
+        m += int(multiple)
 
 
 def level_shapes(spatial_shape: Sequence[int], levels: int) -> list[tuple[int, ...]]:
