@@ -309,7 +309,7 @@ def register(
         fft_pad: pad the grid at its high end (the border replicated; ``v0_init`` with zeros) to a size whose FFTs
             are fast (:func:`~monai_igg.geodesic.registration_schedule.fft_size`, a multiple of
             ``2^(levels - 1)``), register there and crop every field back to ``S``. Sizes with large prime factors
-            make every FFT slow: a 257 x 221 slice took 3.3 s instead of 7.2 s, with the residual 0.289 instead
+            make every FFT slow: a 257 x 221 slice took 3.1 s instead of 7.6 s, with the residual 0.289 instead
             of 0.284. The result is the geodesic of the padded torus: ``energy`` and ``image_error`` include the
             margin, and ``shoot(result.v0)`` on ``S`` is not the same path.
 
