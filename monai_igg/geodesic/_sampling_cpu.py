@@ -67,14 +67,15 @@ class _FusedSample(torch.autograd.Function):
     def backward(ctx, grad: torch.Tensor):
         field, coords = ctx.saved_tensors
         want_f, want_c = ctx.needs_input_grad
-        grad_f = torch.zeros_like(field) if want_f else field.new_empty(0)
-        grad_c = torch.empty_like(coords) if want_c else coords.new_empty(0)
-        # the kernel indexes every array it is given: unused gradients get a placeholder of the right rank
+        grad_f = torch.zeros_like(field) if want_f else None
+        grad_c = torch.empty_like(coords) if want_c else None
+        # numba compiles the kernel for arrays of fixed ranks, so a gradient that is not wanted is passed as a
+        # one-element array of the same rank, which the kernel never reads or writes (want_f / want_c)
         f_arg = grad_f if want_f else field.new_empty((1,) * field.ndim)
         c_arg = _flat(grad_c) if want_c else coords.new_empty((1, 1, 1))
         launch(_STATE["kernels"], (field.ndim - 2, True), field, _flat(coords), _flat(grad.contiguous()), f_arg,
                c_arg, want_f, want_c)
-        return (grad_f if want_f else None), (grad_c if want_c else None)
+        return grad_f, grad_c
 
 
 def fused_sample_periodic(field: torch.Tensor, coords: torch.Tensor) -> torch.Tensor | None:

@@ -334,8 +334,6 @@ def _divergence_error(vs: torch.Tensor, v0: torch.Tensor, num_steps: int, method
 def energy_drift(vs: torch.Tensor, metric: FluidMetric) -> float:
     """Largest factor ``max(E_T / E_0, E_0 / E_T)`` of the kinetic energy ``(L v, v)``, which EPDiff conserves,
     over a batch of paths ``(B, T+1, D, *S)``; 1 for zero or empty paths, inf for a vanished energy."""
-    if vs.shape[0] == 0:
-        return 1.0
     return _drift_factor(*_path_energies(vs, metric))
 
 
