@@ -10,9 +10,11 @@ The arithmetic is that of the eager kernel (periodic central differences without
 into ``K``; the same sums), so the two agree to rounding. Dimension ``d`` of the velocity is its component along
 spatial axis ``d`` (MONAI ``ddf`` convention).
 
-Under autograd its backward is a second fused loop (the adjoint of a periodic central difference is minus itself):
-forward and backward together took 12.7 ms against 43.9 ms for the eager kernel's on 32 fields of 128^2, 19.2 ms
-against 44.5 ms on one 64^3 field, one thread.
+Under autograd its backward is a second fused loop (the adjoint of a periodic central difference is minus itself).
+Like the forward it reads each neighbour's three fields once and writes each gradient once, with every axis's terms
+written out so that the interior loop vectorises: forward and backward together took 1.8 ms against 40.4 ms for the
+eager kernel's on 32 fields of 128^2, 3.0 ms against 43.2 ms on one 64^3 field, one thread. (A first version that
+looped over axes and components inside the voxel took 9.0 and 17.5 ms: its loops did not vectorise.)
 
 numba is imported on first use. Without it, or for a tensor that is not a float32 / float64 CPU tensor,
 :func:`fused_coadjoint` returns ``None`` and the caller uses the eager kernel.
@@ -64,8 +66,7 @@ class _FusedCoadjoint(torch.autograd.Function):
     def backward(ctx, grad: torch.Tensor):
         v, m = ctx.saved_tensors
         grad_v, grad_m = torch.empty_like(v), torch.empty_like(m)
-        as_3d = (lambda t: t.unsqueeze(2)) if v.ndim == 4 else (lambda t: t)  # 2D: (B, 2, 1, H, W)
-        _launch(v.ndim - 2, True, *(as_3d(t) for t in (v, m, grad.contiguous(), grad_v, grad_m)))
+        _launch(v.ndim - 2, True, v, m, grad.contiguous(), grad_v, grad_m)
         return grad_v, grad_m
 
 

@@ -84,58 +84,117 @@ def rows3(v, m, out):
 
 
 @njit(inline="always")
-def neighbours(axis, z, y, x, zp, zm, yp, ym, xp, xm):
-    """The voxels one step ahead and behind along ``axis`` (0, 1, 2 = z, y, x) of ``(z, y, x)``."""
-    if axis == 0:
-        return zp, y, x, zm, y, x
-    if axis == 1:
-        return z, yp, x, z, ym, x
-    return z, y, xp, z, y, xm
+def axis_terms2(gc, gA, vA, mA, gB, vB, mB, gcd, gAd, gBd, vAd, vBd):
+    """What the two neighbours along one axis ``d`` (``A`` ahead, ``B`` behind; 2-tuples of the components) add to
+    the gradients at a voxel (``gc``: ``g`` there; ``*d``: the component ``d`` of the tuple before it).
+
+    Returns ``(gm0, gm1, gv0, gv1, e, dd)``: the axis's part of ``grad_m`` (without ``g_i div v``) and of
+    ``grad_v`` (without ``e``, which belongs to ``grad_v_d`` alone), and ``dd = dd v_d`` for the divergence.
+    """
+    sA = gA[0] * mA[0] + gA[1] * mA[1]
+    sB = gB[0] * mB[0] + gB[1] * mB[1]
+    gm0 = gcd * (vA[0] - vB[0]) - (gA[0] * vAd - gB[0] * vBd)
+    gm1 = gcd * (vA[1] - vB[1]) - (gA[1] * vAd - gB[1] * vBd)
+    gv0 = gBd * mB[0] - gAd * mA[0]
+    gv1 = gBd * mB[1] - gAd * mA[1]
+    e = gc[0] * (mA[0] - mB[0]) + gc[1] * (mA[1] - mB[1]) - (sA - sB)
+    return gm0, gm1, gv0, gv1, e, vAd - vBd
 
 
 @njit(inline="always")
-def backward_point(v, m, g, grad_v, grad_m, b, z, y, x, zp, zm, yp, ym, xp, xm, nd):
-    """One voxel of :func:`coadjoint_backward2` / :func:`coadjoint_backward3`; ``nd`` is a constant there, so that
-    the component loops unroll."""
-    off = 3 - nd
-    div = 0.0
-    for c in range(nd):
-        za, ya, xa, zb, yb, xb = neighbours(c + off, z, y, x, zp, zm, yp, ym, xp, xm)
-        div += v[b, c, za, ya, xa] - v[b, c, zb, yb, xb]
-    for i in range(nd):
-        acc_m = g[b, i, z, y, x] * div
-        acc_v = 0.0
-        for k in range(nd):
-            za, ya, xa, zb, yb, xb = neighbours(k + off, z, y, x, zp, zm, yp, ym, xp, xm)
-            acc_m -= g[b, i, za, ya, xa] * v[b, k, za, ya, xa] - g[b, i, zb, yb, xb] * v[b, k, zb, yb, xb]
-            acc_m += g[b, k, z, y, x] * (v[b, i, za, ya, xa] - v[b, i, zb, yb, xb])
-            acc_v -= g[b, k, za, ya, xa] * m[b, i, za, ya, xa] - g[b, k, zb, yb, xb] * m[b, i, zb, yb, xb]
-        za, ya, xa, zb, yb, xb = neighbours(i + off, z, y, x, zp, zm, yp, ym, xp, xm)
-        ahead = 0.0
-        behind = 0.0
-        for j in range(nd):
-            acc_v += g[b, j, z, y, x] * (m[b, j, za, ya, xa] - m[b, j, zb, yb, xb])
-            ahead += g[b, j, za, ya, xa] * m[b, j, za, ya, xa]
-            behind += g[b, j, zb, yb, xb] * m[b, j, zb, yb, xb]
-        grad_m[b, i, z, y, x] = acc_m
-        grad_v[b, i, z, y, x] = acc_v - (ahead - behind)
+def axis_terms3(gc, gA, vA, mA, gB, vB, mB, gcd, gAd, gBd, vAd, vBd):
+    """:func:`axis_terms2` for 3-tuples: ``(gm0, gm1, gm2, gv0, gv1, gv2, e, dd)``."""
+    sA = gA[0] * mA[0] + gA[1] * mA[1] + gA[2] * mA[2]
+    sB = gB[0] * mB[0] + gB[1] * mB[1] + gB[2] * mB[2]
+    gm0 = gcd * (vA[0] - vB[0]) - (gA[0] * vAd - gB[0] * vBd)
+    gm1 = gcd * (vA[1] - vB[1]) - (gA[1] * vAd - gB[1] * vBd)
+    gm2 = gcd * (vA[2] - vB[2]) - (gA[2] * vAd - gB[2] * vBd)
+    gv0 = gBd * mB[0] - gAd * mA[0]
+    gv1 = gBd * mB[1] - gAd * mA[1]
+    gv2 = gBd * mB[2] - gAd * mA[2]
+    e = gc[0] * (mA[0] - mB[0]) + gc[1] * (mA[1] - mB[1]) + gc[2] * (mA[2] - mB[2]) - (sA - sB)
+    return gm0, gm1, gm2, gv0, gv1, gv2, e, vAd - vBd
 
 
 @njit(inline="always")
-def backward_rows(v, m, g, grad_v, grad_m, nd):
-    nb, _, dz, dy, dx = v.shape
-    for row in prange(nb * dz * dy):
-        b, rest = row // (dz * dy), row % (dz * dy)
-        z, y = rest // dy, rest % dy
-        zp = z + 1 if z + 1 < dz else 0
-        zm = z - 1 if z > 0 else dz - 1
-        yp = y + 1 if y + 1 < dy else 0
-        ym = y - 1 if y > 0 else dy - 1
-        backward_point(v, m, g, grad_v, grad_m, b, z, y, 0, zp, zm, yp, ym, 1 % dx, dx - 1, nd)
-        for x in range(1, dx - 1):
-            backward_point(v, m, g, grad_v, grad_m, b, z, y, x, zp, zm, yp, ym, x + 1, x - 1, nd)
-        if dx > 1:
-            backward_point(v, m, g, grad_v, grad_m, b, z, y, dx - 1, zp, zm, yp, ym, 0, dx - 2, nd)
+def at2(f, b, y, x):
+    return f[b, 0, y, x], f[b, 1, y, x]
+
+
+@njit(inline="always")
+def at3(f, b, z, y, x):
+    return f[b, 0, z, y, x], f[b, 1, z, y, x], f[b, 2, z, y, x]
+
+
+@njit(inline="always")
+def backward_point2(v, m, g, grad_v, grad_m, b, y, yp, ym, x, xp, xm):
+    """One voxel of :func:`coadjoint_backward2`: each neighbour's fields are read once, every axis's terms unrolled
+    (so that the interior loop vectorises like the forward's)."""
+    gc = at2(g, b, y, x)
+    gA, vA, mA = at2(g, b, yp, x), at2(v, b, yp, x), at2(m, b, yp, x)
+    gB, vB, mB = at2(g, b, ym, x), at2(v, b, ym, x), at2(m, b, ym, x)
+    t0 = axis_terms2(gc, gA, vA, mA, gB, vB, mB, gc[0], gA[0], gB[0], vA[0], vB[0])
+    gA, vA, mA = at2(g, b, y, xp), at2(v, b, y, xp), at2(m, b, y, xp)
+    gB, vB, mB = at2(g, b, y, xm), at2(v, b, y, xm), at2(m, b, y, xm)
+    t1 = axis_terms2(gc, gA, vA, mA, gB, vB, mB, gc[1], gA[1], gB[1], vA[1], vB[1])
+    div = t0[5] + t1[5]
+    grad_m[b, 0, y, x] = t0[0] + t1[0] + gc[0] * div
+    grad_m[b, 1, y, x] = t0[1] + t1[1] + gc[1] * div
+    grad_v[b, 0, y, x] = t0[2] + t1[2] + t0[4]
+    grad_v[b, 1, y, x] = t0[3] + t1[3] + t1[4]
+
+
+@njit(inline="always")
+def backward_point3(v, m, g, grad_v, grad_m, b, z, zp, zm, y, yp, ym, x, xp, xm):
+    """:func:`backward_point2` in 3D."""
+    gc = at3(g, b, z, y, x)
+    gA, vA, mA = at3(g, b, zp, y, x), at3(v, b, zp, y, x), at3(m, b, zp, y, x)
+    gB, vB, mB = at3(g, b, zm, y, x), at3(v, b, zm, y, x), at3(m, b, zm, y, x)
+    t0 = axis_terms3(gc, gA, vA, mA, gB, vB, mB, gc[0], gA[0], gB[0], vA[0], vB[0])
+    gA, vA, mA = at3(g, b, z, yp, x), at3(v, b, z, yp, x), at3(m, b, z, yp, x)
+    gB, vB, mB = at3(g, b, z, ym, x), at3(v, b, z, ym, x), at3(m, b, z, ym, x)
+    t1 = axis_terms3(gc, gA, vA, mA, gB, vB, mB, gc[1], gA[1], gB[1], vA[1], vB[1])
+    gA, vA, mA = at3(g, b, z, y, xp), at3(v, b, z, y, xp), at3(m, b, z, y, xp)
+    gB, vB, mB = at3(g, b, z, y, xm), at3(v, b, z, y, xm), at3(m, b, z, y, xm)
+    t2 = axis_terms3(gc, gA, vA, mA, gB, vB, mB, gc[2], gA[2], gB[2], vA[2], vB[2])
+    div = t0[7] + t1[7] + t2[7]
+    grad_m[b, 0, z, y, x] = t0[0] + t1[0] + t2[0] + gc[0] * div
+    grad_m[b, 1, z, y, x] = t0[1] + t1[1] + t2[1] + gc[1] * div
+    grad_m[b, 2, z, y, x] = t0[2] + t1[2] + t2[2] + gc[2] * div
+    grad_v[b, 0, z, y, x] = t0[3] + t1[3] + t2[3] + t0[6]
+    grad_v[b, 1, z, y, x] = t0[4] + t1[4] + t2[4] + t1[6]
+    grad_v[b, 2, z, y, x] = t0[5] + t1[5] + t2[5] + t2[6]
+
+
+@njit(inline="always")
+def backward_rows2(v, m, g, grad_v, grad_m):
+    nb, _, h, w = v.shape
+    for row in prange(nb * h):
+        b, y = row // h, row % h
+        yp = y + 1 if y + 1 < h else 0
+        ym = y - 1 if y > 0 else h - 1
+        backward_point2(v, m, g, grad_v, grad_m, b, y, yp, ym, 0, 1 % w, w - 1)
+        for x in range(1, w - 1):
+            backward_point2(v, m, g, grad_v, grad_m, b, y, yp, ym, x, x + 1, x - 1)
+        if w > 1:
+            backward_point2(v, m, g, grad_v, grad_m, b, y, yp, ym, w - 1, 0, w - 2)
+
+
+@njit(inline="always")
+def backward_rows3(v, m, g, grad_v, grad_m):
+    nb, _, d, h, w = v.shape
+    for row in prange(nb * d * h):
+        b, rest = row // (d * h), row % (d * h)
+        z, y = rest // h, rest % h
+        zp = z + 1 if z + 1 < d else 0
+        zm = z - 1 if z > 0 else d - 1
+        yp = y + 1 if y + 1 < h else 0
+        ym = y - 1 if y > 0 else h - 1
+        backward_point3(v, m, g, grad_v, grad_m, b, z, zp, zm, y, yp, ym, 0, 1 % w, w - 1)
+        for x in range(1, w - 1):
+            backward_point3(v, m, g, grad_v, grad_m, b, z, zp, zm, y, yp, ym, x, x + 1, x - 1)
+        if w > 1:
+            backward_point3(v, m, g, grad_v, grad_m, b, z, zp, zm, y, yp, ym, w - 1, 0, w - 2)
 
 
 # Each kernel twice: threaded, and serial for a forked child. Serial code never starts numba's thread pool, and its
@@ -169,7 +228,7 @@ def coadjoint3_serial(v, m, out):
 
 @njit(parallel=True, cache=True)
 def coadjoint_backward2(v, m, g, grad_v, grad_m):
-    """Gradients of ``<g, 2 ad*_v m>`` with respect to ``v`` and ``m`` for 2D fields passed as ``(B, 2, 1, H, W)``.
+    """Gradients of ``<g, 2 ad*_v m>`` with respect to ``v`` and ``m`` for 2D fields ``(B, 2, H, W)``, threaded.
 
     With ``out_i = sum_d v_d dd m_i + sum_j m_j di v_j + m_i div v`` (``dd`` the doubled central difference along
     axis ``d``, whose adjoint on the torus is ``-dd``):
@@ -177,25 +236,25 @@ def coadjoint_backward2(v, m, g, grad_v, grad_m):
     - ``grad_m_i = -sum_d dd(g_i v_d) + sum_k g_k dk v_i + g_i div v``;
     - ``grad_v_i = sum_j g_j di m_j - sum_k dk(g_k m_i) - di(g . m)``.
     """
-    backward_rows(v, m, g, grad_v, grad_m, 2)
+    backward_rows2(v, m, g, grad_v, grad_m)
 
 
 @njit(cache=True)
 def coadjoint_backward2_serial(v, m, g, grad_v, grad_m):
     """:func:`coadjoint_backward2` on the calling thread."""
-    backward_rows(v, m, g, grad_v, grad_m, 2)
+    backward_rows2(v, m, g, grad_v, grad_m)
 
 
 @njit(parallel=True, cache=True)
 def coadjoint_backward3(v, m, g, grad_v, grad_m):
     """:func:`coadjoint_backward2` for 3D fields ``(B, 3, D, H, W)``."""
-    backward_rows(v, m, g, grad_v, grad_m, 3)
+    backward_rows3(v, m, g, grad_v, grad_m)
 
 
 @njit(cache=True)
 def coadjoint_backward3_serial(v, m, g, grad_v, grad_m):
     """:func:`coadjoint_backward3` on the calling thread."""
-    backward_rows(v, m, g, grad_v, grad_m, 3)
+    backward_rows3(v, m, g, grad_v, grad_m)
 
 
 #: (dims, backward, threaded) -> kernel
