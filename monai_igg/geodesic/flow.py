@@ -88,8 +88,12 @@ def integrate(
         grid = _grid_size(grid_size, size)
         scale = _unit_scale(grid, size, velocities.dtype, velocities.device)
 
+        # one unbind, not a select per step: under autograd each select's backward fills a zero tensor of the whole
+        # path (T + 1 fields) to put one field's gradient in; unbind's backward stacks them once
+        steps = velocities.unbind(1)
+
         def at(k: int) -> torch.Tensor:
-            return velocities[:, k] if scale is None else fourier_downsample(velocities[:, k], grid) * scale
+            return steps[k] if scale is None else fourier_downsample(steps[k], grid) * scale
 
     phi, phi_inv = _integrate(at, velocities.shape[1], forward, history=not last_only)
     if grid == size:

@@ -133,13 +133,13 @@ def _final_inverse_checkpointed(v0: torch.Tensor, metric: FluidMetric, num_steps
     """
 
     def run_block(v: torch.Tensor, u_inv: torch.Tensor, k: int):
-        vs = shoot(v * (k / num_steps), metric, num_steps=k, method=method) * (num_steps / k)
+        vs = (shoot(v * (k / num_steps), metric, num_steps=k, method=method) * (num_steps / k)).unbind(1)
         dt = 1.0 / num_steps
         for j in range(k):
-            v_a, v_b = vs[:, j], vs[:, j + 1]
+            v_a, v_b = vs[j], vs[j + 1]
             back = -0.5 * dt * (v_b + warp(v_a, -dt * v_b))
             u_inv = compose(u_inv, back)
-        return vs[:, -1], u_inv
+        return vs[-1], u_inv
 
     v, u_inv = v0, torch.zeros_like(v0)
     for start in range(0, num_steps, block):
