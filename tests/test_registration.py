@@ -101,7 +101,7 @@ def test_multiresolution_recovers_the_geodesic():
     assert float((res.v0 - v_true).norm() / v_true.norm()) < 0.3
     assert float(res.detjac.min()) > 0
     # the coarse level did most of the work: the fine level started far below the unregistered energy
-    fine_start = res.loss_history[res.evaluations[0] + 1]
+    fine_start = res.loss_history[res.evaluations[0] - res.rejected[0] + 1]  # rejected trials have no energy
     assert fine_start < 0.2 * float((src - tgt).square().sum()) / 0.005**2
 
 
@@ -119,6 +119,45 @@ def test_lbfgs_guard_backtracks_from_rejected_trials():
     trace = minimize_lbfgs(x, energy, max_iter=50, tol=1e-9)
     assert trace.rejected >= 1
     assert torch.allclose(x.detach(), torch.full((50,), 1.9), atol=1e-3)
+
+
+def _quadratic_energy(b: torch.Tensor, points: list):
+    def energy(y):
+        points.append(y.detach().clone())
+        return 1e3 * (y - b).square().sum()  # curvature 2e3
+
+    return energy
+
+
+def test_lbfgs_never_evaluates_a_point_twice():
+    # torch's LBFGS.step re-evaluates its starting point, which the previous chunk's line search had evaluated
+    points: list = []
+
+    def rosenbrock(y):
+        points.append(y.detach().clone())
+        return (100.0 * (y[1:] - y[:-1].square()).square() + (1.0 - y[:-1]).square()).sum()
+
+    x = torch.zeros(10, dtype=torch.float64, requires_grad=True)
+    trace = minimize_lbfgs(x, rosenbrock, max_iter=30, tol=1e-12)
+    assert trace.iterations > 10  # several chunks
+    assert trace.evaluations == len(points)
+    assert all(not torch.equal(p, q) for i, p in enumerate(points) for q in points[:i])
+    assert float(rosenbrock(x.detach())) < 0.5 * 9.0  # 9 at the start
+
+
+def test_lbfgs_first_trial_is_the_newton_step_of_the_given_curvature():
+    b = torch.linspace(-1.0, 2.0, 40)
+    points: list = []
+    x = torch.zeros(40, requires_grad=True)
+    trace = minimize_lbfgs(x, _quadratic_energy(b, points), max_iter=20, tol=1e-9, curvature=2e3)
+    torch.testing.assert_close(points[1], b)  # the exact minimiser, at the first trial
+    assert trace.evaluations <= 4
+    # torch's first trial, 1 / |g|_1 along -g, is far shorter: it has to extrapolate towards b
+    plain: list = []
+    minimize_lbfgs(torch.zeros(40, requires_grad=True), _quadratic_energy(b, plain), max_iter=20, tol=1e-9)
+    assert float((plain[1] - b).norm()) > 0.5 * float(b.norm()) and len(plain) > trace.evaluations
+    with pytest.raises(ValueError, match="curvature"):
+        minimize_lbfgs(torch.zeros(3, requires_grad=True), _quadratic_energy(b[:3], []), 5, 1e-6, curvature=0.0)
 
 
 def test_lbfgs_register_rejects_unstable_trials_and_converges():

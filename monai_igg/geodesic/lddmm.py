@@ -92,7 +92,8 @@ class RegistrationResult:
         warped: ``source o phi_1^-1`` ``(B, C, *S)``.
         detjac: Jacobian determinant of ``phi_1`` ``(B, 1, *S)``.
         loss_history: total energy (summed over the batch) of every evaluated point, levels in order,
-            each level ending with its final energy.
+            each level ending with its final energy (a level's ``evaluations[i] - rejected[i]`` points, then
+            that energy).
         energy: final ``(L v0, v0)`` per pair ``(B,)``.
         image_error: final ``||s o phi_1^-1 - f||^2`` per pair ``(B,)``.
         num_steps: time steps T of the returned geodesic.
@@ -483,8 +484,11 @@ def register(
                 # tol is relative to the unregistered mismatch of the level, not to the level's starting
                 # energy: a fine level that starts from the coarse solution must not iterate longer.
                 unregistered = float((src - tgt).square().sum()) / sigma2
+                # the prior of the whitened unknown is |x|^2, and the image term's Gauss-Newton part is >= 0:
+                # the energy's curvature is at least 2, whose Newton step is the first trial
                 trace = minimize_lbfgs(
-                    x, energy, max_iter, tol, scale=unregistered, geodesic_errors=(NonFiniteError,), progress=progress
+                    x, energy, max_iter, tol, scale=unregistered, geodesic_errors=(NonFiniteError,), progress=progress,
+                    curvature=2.0,
                 )
             else:
                 trace = minimize_adam(x, energy, max_iter, tol, lr, patience, (NonFiniteError,), progress)

@@ -88,6 +88,7 @@ def minimize_lbfgs(
     scale: float | None = None,
     geodesic_errors: tuple[type[BaseException], ...] = (),
     progress: bool = False,
+    curvature: float | None = None,
 ) -> OptimisationTrace:
     """Minimise ``energy`` over the leaf tensor ``x`` (updated in place) with guarded L-BFGS.
 
@@ -102,6 +103,10 @@ def minimize_lbfgs(
         scale: the energy unit of ``tol`` and of the barrier (> 0); None: the energy at the starting point.
         geodesic_errors: exceptions of ``energy`` that mean "this point does not integrate".
         progress: show a tqdm bar of the evaluations.
+        curvature: a lower bound ``c`` of the energy's curvature (its Hessian ``>= c I``, in the units of
+            ``energy``), e.g. that of a quadratic prior. The first trial step is then the Newton step of that
+            curvature, ``-g / c``, instead of torch's ``-g / |g|_1``, which on a large unknown is orders of
+            magnitude too short and costs one evaluation per x10 of extrapolation. None: torch's.
 
     Returns:
         :class:`OptimisationTrace` (``history`` holds the energy of every accepted-or-tried finite point).
@@ -126,10 +131,19 @@ def minimize_lbfgs(
     fixed_scale = scale is not None and scale > 0
     scale = float(scale) if fixed_scale else 1.0
     bar = tqdm(disable=not progress, desc="LDDMM L-BFGS", leave=False)
+    # torch's LBFGS.step starts by evaluating the current point, which the last line search evaluated already:
+    # the last few evaluated points are kept (the accepted one is not always the last tried), so that a chunk
+    # boundary costs no energy evaluation
+    cache: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
 
     def closure() -> torch.Tensor:
         nonlocal scale
         opt.zero_grad()
+        point = x.detach()
+        for seen, loss, grad in cache:
+            if torch.equal(seen, point):
+                x.grad = grad.clone()
+                return loss
         first = trace.evaluations == 0
         trace.evaluations += 1
         bar.update(1)
@@ -150,11 +164,21 @@ def minimize_lbfgs(
             value, loss = 1.0, loss / value
         trace.history.append(value * scale)
         bar.set_postfix(energy=f"{value * scale:.4g}")
+        cache.append((point.clone(), loss.detach(), x.grad.clone()))
+        del cache[:-3]
         return loss.detach()
 
     previous = None
+    first_chunk = curvature is not None and x.numel() > 0
+    if first_chunk:
+        check_positive_curvature(curvature)
+        closure()  # the gradient at the start (cached: torch's first evaluation reuses it)
+        # torch's first trial is t * -g with t = min(1, 1 / |g|_1) * lr; the normalised energy's curvature is
+        # curvature / scale, so lr is chosen to make t = scale / curvature
+        g1 = float(x.grad.abs().sum())
+        opt.param_groups[0]["lr"] = scale / float(curvature) * max(1.0, g1)
     while x.numel() > 0 and trace.iterations < max_iter:
-        todo = min(chunk, max_iter - trace.iterations)
+        todo = 1 if first_chunk else min(chunk, max_iter - trace.iterations)
         opt.param_groups[0]["max_iter"] = todo
         opt.param_groups[0]["max_eval"] = 2 * todo + 5
         before = int(opt.state[x].get("n_iter", 0))
@@ -166,11 +190,20 @@ def minimize_lbfgs(
             break
         trace.iterations += done
         previous = (current, max(done, 1))
+        if first_chunk:  # later iterations: L-BFGS's own scaling, unit steps
+            first_chunk = False
+            opt.param_groups[0]["lr"] = 1.0
         if done < todo:  # torch's own tests fired: no further progress possible
             trace.converged = True
             break
     bar.close()
     return trace
+
+
+def check_positive_curvature(curvature: float) -> None:
+    if not (isinstance(curvature, (int, float)) and not isinstance(curvature, bool) and curvature > 0
+            and math.isfinite(curvature)):
+        raise ValueError(f"`curvature` must be a finite number > 0, got {curvature!r}.")
 
 
 def minimize_adam(
