@@ -552,6 +552,31 @@ def test_fused_sampling_in_a_forked_child():
     assert _true_in_a_forked_child(same)
 
 
+@pytest.mark.parametrize("shape, batch", [((9, 7), 1), ((6, 7, 5), 1), ((6, 7, 5), 2)])
+def test_fused_sampling_split_scatter(monkeypatch, shape, batch):
+    """With fewer batch items than threads, each item's scatter of the field's gradient runs in several parts (own
+    zeroed copies, summed after): the same gradients to rounding, and in a forked child (serial build) to the bit."""
+    from monai_igg.geodesic import _sampling_cpu
+
+    g = torch.Generator().manual_seed(5)
+    field = torch.randn(batch, 3, *shape, generator=g, dtype=torch.float64).requires_grad_(True)
+    coords = _off_grid_coords(shape, batch, 2.0, torch.float64).requires_grad_(True)
+    w = torch.randn(batch, 3, *shape, generator=g, dtype=torch.float64)
+
+    def grads():
+        return torch.autograd.grad(_sampling_cpu.fused_sample_periodic(field, coords), (field, coords), w)
+
+    whole = grads()
+    monkeypatch.setattr(_sampling_cpu, "MIN_POINTS_PER_PART", 4)
+    monkeypatch.setattr(_sampling_cpu, "launch_threads", lambda: 4)
+    assert _sampling_cpu._scatter_parts(batch, math.prod(shape)) == 4 // batch
+    split = grads()
+    torch.testing.assert_close(split[0], whole[0], rtol=1e-12, atol=1e-12)
+    assert not torch.equal(split[0], whole[0])  # the parts really changed the order of the sums
+    assert torch.equal(split[1], whole[1])  # the coordinates' gradient is a gather: untouched
+    assert _true_in_a_forked_child(lambda: all(torch.equal(a, b) for a, b in zip(grads(), split)))
+
+
 def test_integrate_without_numba_is_the_same_flow(monkeypatch):
     """Without numba the flow is integrated by grid_sample, to rounding the same."""
     from monai_igg.geodesic import _sampling_cpu

@@ -18,12 +18,19 @@ _POOL: dict = {"pid": None}
 _LOCK = threading.Lock()
 
 
+def launch_threads() -> int:
+    """The threads a launch uses: torch's (``torch.set_num_threads``), at most numba's ``NUMBA_NUM_THREADS``."""
+    import numba
+
+    return max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+
+
 def launch(kernels: dict, key: tuple, *args) -> None:
     """Run ``kernels[(*key, threaded)]`` on ``args``, tensors (contiguous, CPU) passed as their numpy views."""
     import numba
 
     torch_threads = torch.get_num_threads()
-    threads = max(1, min(torch_threads, numba.config.NUMBA_NUM_THREADS))
+    threads = launch_threads()
     # threaded (also for one thread: its loops were measured 2.5x faster than the serial build's on 64^3) only in
     # the process that started numba's pool
     threaded = _POOL["pid"] in (None, os.getpid())

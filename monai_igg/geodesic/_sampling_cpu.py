@@ -10,7 +10,7 @@ writes the interpolated channels; the backward loop gives both gradients in one 
 The values are those of ``grid_sample(align_corners=True)`` on the padded field up to rounding: here the weights
 come from the voxel coordinates directly, without the round trip through normalised coordinates (which costs
 ``N * eps`` of a voxel). At a coordinate on a grid line the gradient with respect to it is the one-sided
-derivative of the upper cell, as ``grid_sample``'s.
+derivative's mean over both sides, the central difference (see ``slope`` in the kernels).
 
 In a process forked after numba's thread pool started (a ``DataLoader`` worker: the pool does not survive a fork) a
 serial build of the same loops runs, with the same values, so that a training resumed in another process repeats
@@ -23,7 +23,7 @@ from __future__ import annotations
 import torch
 from torch.autograd.function import once_differentiable
 
-from ._numba_pool import launch
+from ._numba_pool import launch, launch_threads
 
 __all__ = ["fused_sample_periodic"]
 
@@ -73,9 +73,23 @@ class _FusedSample(torch.autograd.Function):
         # one-element array of the same rank, which the kernel never reads or writes (want_f / want_c)
         f_arg = grad_f if want_f else field.new_empty((1,) * field.ndim)
         c_arg = _flat(grad_c) if want_c else coords.new_empty((1, 1, 1))
+        parts = _scatter_parts(field.shape[0], grad.shape[2:].numel()) if want_f else 1
+        # the scatter's extra copies (see the kernel); their number depends on the thread count alone, so that the
+        # serial build of a forked child repeats the same sums
+        extra = field.new_zeros((parts - 1, field.shape[0] * field.shape[1], field.shape[2:].numel()))
         launch(_STATE["kernels"], (field.ndim - 2, True), field, _flat(coords), _flat(grad.contiguous()), f_arg,
-               c_arg, want_f, want_c)
+               c_arg, want_f, want_c, extra)
         return grad_f, grad_c
+
+
+#: fewest points per run of a split scatter: below it a run costs less than the extra copy's zeroing and sum
+MIN_POINTS_PER_PART = 2**14
+
+
+def _scatter_parts(batch: int, points: int) -> int:
+    """Runs per batch item of the field's gradient scatter: the threads that the batch leaves idle (at 1 thread, or
+    with at least as many items as threads: 1)."""
+    return max(1, min(launch_threads() // max(batch, 1), points // MIN_POINTS_PER_PART))
 
 
 def fused_sample_periodic(field: torch.Tensor, coords: torch.Tensor) -> torch.Tensor | None:

@@ -174,13 +174,29 @@ def _loops(point_forward, point_backward):
                 point_forward(ff, c, oo, b, p, nc, n0, n1, n2, one)
 
     @njit(inline="always")
-    def backward_all(f, c, g, grad_f, grad_c, want_f, want_c):
+    def backward_all(f, c, g, grad_f, grad_c, want_f, want_c, extra):
         nb, nc, npts = f.shape[0], f.shape[1], c.shape[2]
         n0, n1, n2 = f.shape[2], f.shape[3], f.shape[-1]
         ff, gg = f.reshape(nb * nc, -1), g.reshape(nb * nc, npts)
         gf = grad_f.reshape(grad_f.shape[0] * grad_f.shape[1], -1)
         one = np.ones(1, c.dtype)[0]
-        if want_f:
+        nparts = extra.shape[0] + 1
+        if want_f and nparts > 1:
+            # fewer batch items than threads: each item's points in `nparts` runs, the first scattering into gf,
+            # the others into their own zeroed copies in `extra` (race-free), then the copies added to gf
+            for b in range(nb):
+                for q in prange(nparts):
+                    target = gf if q == 0 else extra[q - 1]
+                    for p in range((q * npts) // nparts, ((q + 1) * npts) // nparts):
+                        point_backward(ff, c, gg, target, grad_c, b, p, True, want_c, nc, n0, n1, n2, one)
+            nv = gf.shape[1]
+            for i in prange(gf.shape[0] * nv):
+                k, vox = i // nv, i % nv
+                total = gf[k, vox]
+                for q in range(nparts - 1):
+                    total += extra[q, k, vox]
+                gf[k, vox] = total
+        elif want_f:
             # the field's gradient is a scatter: points of one batch item may hit the same voxel, so the items
             # are the parallel loop and each item's points run in order (race-free)
             for b in prange(nb):
@@ -223,27 +239,29 @@ def sample3_serial(f, c, out):
 
 
 @njit(parallel=True, cache=True)
-def sample_backward2(f, c, g, grad_f, grad_c, want_f, want_c):
-    """Gradients of ``<g, sample2(f, c)>``: ``grad_f`` (zero-filled on entry) and ``grad_c``; 2D ``f``."""
-    backward_all2(f, c, g, grad_f, grad_c, want_f, want_c)
+def sample_backward2(f, c, g, grad_f, grad_c, want_f, want_c, extra):
+    """Gradients of ``<g, sample2(f, c)>``: ``grad_f`` (zero-filled on entry) and ``grad_c``; 2D ``f``. ``extra``
+    ``(P - 1, B * C, voxels)``, zero-filled, splits each batch item's scatter into ``P`` parallel runs (``P = 1``:
+    ``extra`` has no rows, and the batch items are the parallel loop)."""
+    backward_all2(f, c, g, grad_f, grad_c, want_f, want_c, extra)
 
 
 @njit(cache=True)
-def sample_backward2_serial(f, c, g, grad_f, grad_c, want_f, want_c):
+def sample_backward2_serial(f, c, g, grad_f, grad_c, want_f, want_c, extra):
     """:func:`sample_backward2` on the calling thread (the field's scatter runs in the same order: the same values;
     about 3x slower than the threaded build at one thread, which only a forked child of a training uses)."""
-    backward_all2(f, c, g, grad_f, grad_c, want_f, want_c)
+    backward_all2(f, c, g, grad_f, grad_c, want_f, want_c, extra)
 
 
 @njit(parallel=True, cache=True)
-def sample_backward3(f, c, g, grad_f, grad_c, want_f, want_c):
+def sample_backward3(f, c, g, grad_f, grad_c, want_f, want_c, extra):
     """:func:`sample_backward2` for 3D ``f``."""
-    backward_all3(f, c, g, grad_f, grad_c, want_f, want_c)
+    backward_all3(f, c, g, grad_f, grad_c, want_f, want_c, extra)
 
 
 @njit(cache=True)
-def sample_backward3_serial(f, c, g, grad_f, grad_c, want_f, want_c):
-    backward_all3(f, c, g, grad_f, grad_c, want_f, want_c)
+def sample_backward3_serial(f, c, g, grad_f, grad_c, want_f, want_c, extra):
+    backward_all3(f, c, g, grad_f, grad_c, want_f, want_c, extra)
 
 
 #: (dims, backward, threaded) -> kernel
