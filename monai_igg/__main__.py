@@ -122,6 +122,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--fold-retries", type=int, default=2,
         help="register a folded result again with more steps / a smoother kernel, at most this often (default 2)",
     )
+    reg.add_argument(
+        "--fft-pad", action="store_true",
+        help="pad the grid at its high end to a size whose FFTs are fast (no prime factor above 11), register there "
+             "and crop back: much faster for sizes like 257 x 221; needs a background margin, and the result is the "
+             "geodesic of the padded torus",
+    )
     reg.add_argument("--no-normalize", action="store_true", help="keep raw intensities (else joint [0, 1] scaling)")
     reg.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="torch device")
     reg.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -351,6 +357,7 @@ def _run_register(args) -> dict:
             courant=args.courant,
             max_steps=args.max_steps,
             fold_retries=args.fold_retries,
+            fft_pad=args.fft_pad,
             progress=not args.quiet,
         )
     notes = [f"folded result registered again: {r}" for r in res.retries]
@@ -394,6 +401,7 @@ def _run_register(args) -> dict:
         "lr": args.lr,
         "num_steps": res.num_steps,
         "method": args.method,
+        "fft_pad": args.fft_pad,
         "optimizer": args.optimizer or ("adam" if args.lr is not None else "lbfgs"),
         "levels": len(res.iterations) - len(res.retries),
         "modes": list(res.modes),

@@ -108,3 +108,20 @@ def test_register_new_options_and_summary(tmp_path):
         courant = 0.25 if run == "options" else 0.5
         assert summary["num_steps"] == max(4, int(np.ceil(speed / courant - 1e-6)))  # the CFL rule
     assert summary["optimizer"] == "adam" and summary["modes"] == [9, 9] and summary["levels"] == 1
+
+
+def test_register_fft_pad(tmp_path):
+    """--fft-pad registers on an FFT-friendly padded grid (29 is prime) and writes fields of the input's grid."""
+    out = tmp_path / "padded"
+    rc = main(["register", "--demo", "--demo-size", "29", "--fft-pad", "--out", str(out), "--quiet"])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["fft_pad"] is True and summary["status"] == "registered"
+    assert summary["image_error_ratio"] < 0.1
+    for name, shape in (("v0.nii.gz", (29, 29, 1, 2)), ("warped.nii.gz", (29, 29)), ("detjac.nii.gz", (29, 29))):
+        assert nib.load(out / name).shape == shape
+    # the flag reached register: the geodesic of the padded torus is another one than that of the 29 x 29 torus
+    plain = tmp_path / "plain"
+    assert main(["register", "--demo", "--demo-size", "29", "--out", str(plain), "--quiet"]) == 0
+    assert json.loads((plain / "summary.json").read_text())["fft_pad"] is False
+    assert not np.allclose(nib.load(out / "v0.nii.gz").get_fdata(), nib.load(plain / "v0.nii.gz").get_fdata())
