@@ -121,14 +121,6 @@ def test_lbfgs_guard_backtracks_from_rejected_trials():
     assert torch.allclose(x.detach(), torch.full((50,), 1.9), atol=1e-3)
 
 
-def _quadratic_energy(b: torch.Tensor, points: list):
-    def energy(y):
-        points.append(y.detach().clone())
-        return 1e3 * (y - b).square().sum()  # curvature 2e3
-
-    return energy
-
-
 def test_lbfgs_never_evaluates_a_point_twice():
     # torch's LBFGS.step re-evaluates its starting point, which the previous chunk's line search had evaluated
     points: list = []
@@ -143,21 +135,6 @@ def test_lbfgs_never_evaluates_a_point_twice():
     assert trace.evaluations == len(points)
     assert all(not torch.equal(p, q) for i, p in enumerate(points) for q in points[:i])
     assert float(rosenbrock(x.detach())) < 0.5 * 9.0  # 9 at the start
-
-
-def test_lbfgs_first_trial_is_the_newton_step_of_the_given_curvature():
-    b = torch.linspace(-1.0, 2.0, 40)
-    points: list = []
-    x = torch.zeros(40, requires_grad=True)
-    trace = minimize_lbfgs(x, _quadratic_energy(b, points), max_iter=20, tol=1e-9, curvature=2e3)
-    torch.testing.assert_close(points[1], b)  # the exact minimiser, at the first trial
-    assert trace.evaluations <= 4
-    # torch's first trial, 1 / |g|_1 along -g, is far shorter: it has to extrapolate towards b
-    plain: list = []
-    minimize_lbfgs(torch.zeros(40, requires_grad=True), _quadratic_energy(b, plain), max_iter=20, tol=1e-9)
-    assert float((plain[1] - b).norm()) > 0.5 * float(b.norm()) and len(plain) > trace.evaluations
-    with pytest.raises(ValueError, match="curvature"):
-        minimize_lbfgs(torch.zeros(3, requires_grad=True), _quadratic_energy(b[:3], []), 5, 1e-6, curvature=0.0)
 
 
 def test_lbfgs_register_rejects_unstable_trials_and_converges():
@@ -178,6 +155,21 @@ def test_convergence_stops_before_max_iter():
         res = register(src, tgt, METRIC, sigma=0.02, max_iter=300, optimizer=optimizer, lr=lr)
         assert res.converged and res.iterations[-1] < 300
         assert _residual(res, src, tgt) < 0.3
+
+
+def test_default_tol_stops_early_at_the_same_accuracy():
+    """The default L-BFGS tol (3e-3) against the previous 1e-4 on the 64^2 demo pair: fewer iterations, the same
+    residual and map to 10 %."""
+    from monai_igg.data import demo_pair
+
+    pair = demo_pair(spatial_dims=2, size=64, max_displacement=3.0)
+    src, tgt = pair["source"].as_tensor()[None].float(), pair["target"].as_tensor()[None].float()
+    true = pair["phi_inv"][-1][None].float()
+    default, strict = register(src, tgt, sigma=0.02), register(src, tgt, sigma=0.02, tol=1e-4)
+    assert sum(default.iterations) < 0.7 * sum(strict.iterations)
+    assert _residual(default, src, tgt) < 1.1 * _residual(strict, src, tgt)
+    errors = [float((r.phi_inv[:, -1] - true).norm(dim=1).mean()) for r in (default, strict)]
+    assert errors[0] < 1.1 * errors[1]
 
 
 def test_folding_retry_reports_what_changed():

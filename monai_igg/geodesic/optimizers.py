@@ -88,7 +88,6 @@ def minimize_lbfgs(
     scale: float | None = None,
     geodesic_errors: tuple[type[BaseException], ...] = (),
     progress: bool = False,
-    curvature: float | None = None,
 ) -> OptimisationTrace:
     """Minimise ``energy`` over the leaf tensor ``x`` (updated in place) with guarded L-BFGS.
 
@@ -103,10 +102,6 @@ def minimize_lbfgs(
         scale: the energy unit of ``tol`` and of the barrier (> 0); None: the energy at the starting point.
         geodesic_errors: exceptions of ``energy`` that mean "this point does not integrate".
         progress: show a tqdm bar of the evaluations.
-        curvature: a lower bound ``c`` of the energy's curvature (its Hessian ``>= c I``, in the units of
-            ``energy``), e.g. that of a quadratic prior. The first trial step is then the Newton step of that
-            curvature, ``-g / c``, instead of torch's ``-g / |g|_1``, which on a large unknown is orders of
-            magnitude too short and costs one evaluation per x10 of extrapolation. None: torch's.
 
     Returns:
         :class:`OptimisationTrace` (``history`` holds the energy of every accepted-or-tried finite point).
@@ -169,16 +164,8 @@ def minimize_lbfgs(
         return loss.detach()
 
     previous = None
-    first_chunk = curvature is not None and x.numel() > 0
-    if first_chunk:
-        check_positive_curvature(curvature)
-        closure()  # the gradient at the start (cached: torch's first evaluation reuses it)
-        # torch's first trial is t * -g with t = min(1, 1 / |g|_1) * lr; the normalised energy's curvature is
-        # curvature / scale, so lr is chosen to make t = scale / curvature
-        g1 = float(x.grad.abs().sum())
-        opt.param_groups[0]["lr"] = scale / float(curvature) * max(1.0, g1)
     while x.numel() > 0 and trace.iterations < max_iter:
-        todo = 1 if first_chunk else min(chunk, max_iter - trace.iterations)
+        todo = min(chunk, max_iter - trace.iterations)
         opt.param_groups[0]["max_iter"] = todo
         opt.param_groups[0]["max_eval"] = 2 * todo + 5
         before = int(opt.state[x].get("n_iter", 0))
@@ -190,20 +177,11 @@ def minimize_lbfgs(
             break
         trace.iterations += done
         previous = (current, max(done, 1))
-        if first_chunk:  # later iterations: L-BFGS's own scaling, unit steps
-            first_chunk = False
-            opt.param_groups[0]["lr"] = 1.0
         if done < todo:  # torch's own tests fired: no further progress possible
             trace.converged = True
             break
     bar.close()
     return trace
-
-
-def check_positive_curvature(curvature: float) -> None:
-    if not (isinstance(curvature, (int, float)) and not isinstance(curvature, bool) and curvature > 0
-            and math.isfinite(curvature)):
-        raise ValueError(f"`curvature` must be a finite number > 0, got {curvature!r}.")
 
 
 def minimize_adam(
