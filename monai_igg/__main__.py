@@ -109,7 +109,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="optimiser on the whitened v0 (default lbfgs; adam when --lr is given)",
     )
     reg.add_argument("--max-iter", type=_positive_int, default=None, help="iterations per level (lbfgs 100, adam 150)")
-    reg.add_argument("--tol", type=_positive_float, default=None, help="convergence: relative energy decrease")
+    reg.add_argument(
+        "--tol", type=_positive_float, default=None,
+        help="convergence: relative energy decrease (default: lbfgs 3e-3, adam 1e-6)",
+    )
     reg.add_argument("--lr", type=_positive_float, default=None, help="Adam learning rate on the whitened v0 (0.05)")
     reg.add_argument(
         "--levels", type=_positive_int, default=None, help="coarse-to-fine levels (default: halve down to 32 voxels)"
