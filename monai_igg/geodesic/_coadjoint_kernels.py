@@ -9,6 +9,30 @@ __all__ = ["KERNELS"]
 
 
 @njit(inline="always")
+def wrapped(i, n):
+    """The periodic neighbours ``i + 1`` and ``i - 1`` of index ``i`` on an axis of ``n``."""
+    return (i + 1 if i + 1 < n else 0), (i - 1 if i > 0 else n - 1)
+
+
+@njit(inline="always")
+def row2(row, h):
+    """Batch item, ``y`` and its neighbours of row ``row`` of the loop over ``(B, H)``."""
+    b, y = row // h, row % h
+    yp, ym = wrapped(y, h)
+    return b, y, yp, ym
+
+
+@njit(inline="always")
+def row3(row, d, h):
+    """Batch item, ``z``, ``y`` and their neighbours of row ``row`` of the loop over ``(B, D, H)``."""
+    b, rest = row // (d * h), row % (d * h)
+    z, y = rest // h, rest % h
+    zp, zm = wrapped(z, d)
+    yp, ym = wrapped(y, h)
+    return b, z, zp, zm, y, yp, ym
+
+
+@njit(inline="always")
 def point2(v, m, out, b, y, yp, ym, x, xp, xm):
     v0, v1 = v[b, 0, y, x], v[b, 1, y, x]
     m0, m1 = m[b, 0, y, x], m[b, 1, y, x]
@@ -27,9 +51,7 @@ def point2(v, m, out, b, y, yp, ym, x, xp, xm):
 def rows2(v, m, out):
     nb, _, h, w = v.shape
     for row in prange(nb * h):
-        b, y = row // h, row % h
-        yp = y + 1 if y + 1 < h else 0
-        ym = y - 1 if y > 0 else h - 1
+        b, y, yp, ym = row2(row, h)
         # the wrapped first and last columns apart, so that the interior loop has unit-stride neighbours
         point2(v, m, out, b, y, yp, ym, 0, 1 % w, w - 1)
         for x in range(1, w - 1):
@@ -70,12 +92,7 @@ def point3(v, m, out, b, z, zp, zm, y, yp, ym, x, xp, xm):
 def rows3(v, m, out):
     nb, _, d, h, w = v.shape
     for row in prange(nb * d * h):
-        b, rest = row // (d * h), row % (d * h)
-        z, y = rest // h, rest % h
-        zp = z + 1 if z + 1 < d else 0
-        zm = z - 1 if z > 0 else d - 1
-        yp = y + 1 if y + 1 < h else 0
-        ym = y - 1 if y > 0 else h - 1
+        b, z, zp, zm, y, yp, ym = row3(row, d, h)
         point3(v, m, out, b, z, zp, zm, y, yp, ym, 0, 1 % w, w - 1)
         for x in range(1, w - 1):
             point3(v, m, out, b, z, zp, zm, y, yp, ym, x, x + 1, x - 1)
@@ -170,9 +187,7 @@ def backward_point3(v, m, g, grad_v, grad_m, b, z, zp, zm, y, yp, ym, x, xp, xm)
 def backward_rows2(v, m, g, grad_v, grad_m):
     nb, _, h, w = v.shape
     for row in prange(nb * h):
-        b, y = row // h, row % h
-        yp = y + 1 if y + 1 < h else 0
-        ym = y - 1 if y > 0 else h - 1
+        b, y, yp, ym = row2(row, h)
         backward_point2(v, m, g, grad_v, grad_m, b, y, yp, ym, 0, 1 % w, w - 1)
         for x in range(1, w - 1):
             backward_point2(v, m, g, grad_v, grad_m, b, y, yp, ym, x, x + 1, x - 1)
@@ -184,12 +199,7 @@ def backward_rows2(v, m, g, grad_v, grad_m):
 def backward_rows3(v, m, g, grad_v, grad_m):
     nb, _, d, h, w = v.shape
     for row in prange(nb * d * h):
-        b, rest = row // (d * h), row % (d * h)
-        z, y = rest // h, rest % h
-        zp = z + 1 if z + 1 < d else 0
-        zm = z - 1 if z > 0 else d - 1
-        yp = y + 1 if y + 1 < h else 0
-        ym = y - 1 if y > 0 else h - 1
+        b, z, zp, zm, y, yp, ym = row3(row, d, h)
         backward_point3(v, m, g, grad_v, grad_m, b, z, zp, zm, y, yp, ym, 0, 1 % w, w - 1)
         for x in range(1, w - 1):
             backward_point3(v, m, g, grad_v, grad_m, b, z, zp, zm, y, yp, ym, x, x + 1, x - 1)
