@@ -101,13 +101,14 @@ def rows3(v, m, out):
 
 
 @njit(inline="always")
-def axis_terms2(gc, gA, vA, mA, gB, vB, mB, gcd, gAd, gBd, vAd, vBd):
-    """What the two neighbours along one axis ``d`` (``A`` ahead, ``B`` behind; 2-tuples of the components) add to
-    the gradients at a voxel (``gc``: ``g`` there; ``*d``: the component ``d`` of the tuple before it).
+def axis_terms2(gc, gA, vA, mA, gB, vB, mB, d):
+    """What the two neighbours along axis ``d`` (``A`` ahead, ``B`` behind; 2-tuples of the components) add to the
+    gradients at a voxel (``gc``: ``g`` there). ``d`` is a literal at every call, so the tuples' ``[d]`` fold away.
 
     Returns ``(gm0, gm1, gv0, gv1, e, dd)``: the axis's part of ``grad_m`` (without ``g_i div v``) and of
     ``grad_v`` (without ``e``, which belongs to ``grad_v_d`` alone), and ``dd = dd v_d`` for the divergence.
     """
+    gcd, gAd, gBd, vAd, vBd = gc[d], gA[d], gB[d], vA[d], vB[d]
     sA = gA[0] * mA[0] + gA[1] * mA[1]
     sB = gB[0] * mB[0] + gB[1] * mB[1]
     gm0 = gcd * (vA[0] - vB[0]) - (gA[0] * vAd - gB[0] * vBd)
@@ -119,8 +120,9 @@ def axis_terms2(gc, gA, vA, mA, gB, vB, mB, gcd, gAd, gBd, vAd, vBd):
 
 
 @njit(inline="always")
-def axis_terms3(gc, gA, vA, mA, gB, vB, mB, gcd, gAd, gBd, vAd, vBd):
+def axis_terms3(gc, gA, vA, mA, gB, vB, mB, d):
     """:func:`axis_terms2` for 3-tuples: ``(gm0, gm1, gm2, gv0, gv1, gv2, e, dd)``."""
+    gcd, gAd, gBd, vAd, vBd = gc[d], gA[d], gB[d], vA[d], vB[d]
     sA = gA[0] * mA[0] + gA[1] * mA[1] + gA[2] * mA[2]
     sB = gB[0] * mB[0] + gB[1] * mB[1] + gB[2] * mB[2]
     gm0 = gcd * (vA[0] - vB[0]) - (gA[0] * vAd - gB[0] * vBd)
@@ -150,10 +152,10 @@ def backward_point2(v, m, g, grad_v, grad_m, b, y, yp, ym, x, xp, xm):
     gc = at2(g, b, y, x)
     gA, vA, mA = at2(g, b, yp, x), at2(v, b, yp, x), at2(m, b, yp, x)
     gB, vB, mB = at2(g, b, ym, x), at2(v, b, ym, x), at2(m, b, ym, x)
-    t0 = axis_terms2(gc, gA, vA, mA, gB, vB, mB, gc[0], gA[0], gB[0], vA[0], vB[0])
+    t0 = axis_terms2(gc, gA, vA, mA, gB, vB, mB, 0)
     gA, vA, mA = at2(g, b, y, xp), at2(v, b, y, xp), at2(m, b, y, xp)
     gB, vB, mB = at2(g, b, y, xm), at2(v, b, y, xm), at2(m, b, y, xm)
-    t1 = axis_terms2(gc, gA, vA, mA, gB, vB, mB, gc[1], gA[1], gB[1], vA[1], vB[1])
+    t1 = axis_terms2(gc, gA, vA, mA, gB, vB, mB, 1)
     div = t0[5] + t1[5]
     grad_m[b, 0, y, x] = t0[0] + t1[0] + gc[0] * div
     grad_m[b, 1, y, x] = t0[1] + t1[1] + gc[1] * div
@@ -167,13 +169,13 @@ def backward_point3(v, m, g, grad_v, grad_m, b, z, zp, zm, y, yp, ym, x, xp, xm)
     gc = at3(g, b, z, y, x)
     gA, vA, mA = at3(g, b, zp, y, x), at3(v, b, zp, y, x), at3(m, b, zp, y, x)
     gB, vB, mB = at3(g, b, zm, y, x), at3(v, b, zm, y, x), at3(m, b, zm, y, x)
-    t0 = axis_terms3(gc, gA, vA, mA, gB, vB, mB, gc[0], gA[0], gB[0], vA[0], vB[0])
+    t0 = axis_terms3(gc, gA, vA, mA, gB, vB, mB, 0)
     gA, vA, mA = at3(g, b, z, yp, x), at3(v, b, z, yp, x), at3(m, b, z, yp, x)
     gB, vB, mB = at3(g, b, z, ym, x), at3(v, b, z, ym, x), at3(m, b, z, ym, x)
-    t1 = axis_terms3(gc, gA, vA, mA, gB, vB, mB, gc[1], gA[1], gB[1], vA[1], vB[1])
+    t1 = axis_terms3(gc, gA, vA, mA, gB, vB, mB, 1)
     gA, vA, mA = at3(g, b, z, y, xp), at3(v, b, z, y, xp), at3(m, b, z, y, xp)
     gB, vB, mB = at3(g, b, z, y, xm), at3(v, b, z, y, xm), at3(m, b, z, y, xm)
-    t2 = axis_terms3(gc, gA, vA, mA, gB, vB, mB, gc[2], gA[2], gB[2], vA[2], vB[2])
+    t2 = axis_terms3(gc, gA, vA, mA, gB, vB, mB, 2)
     div = t0[7] + t1[7] + t2[7]
     grad_m[b, 0, z, y, x] = t0[0] + t1[0] + t2[0] + gc[0] * div
     grad_m[b, 1, z, y, x] = t0[1] + t1[1] + t2[1] + gc[1] * div

@@ -82,7 +82,8 @@ class _FusedSample(torch.autograd.Function):
         return grad_f, grad_c
 
 
-#: fewest points per run of a split scatter: below it a run costs less than the extra copy's zeroing and sum
+#: fewest points per run of a split scatter: a run has to repay zeroing and adding its copy of the field (a chosen
+#: value, not a tuned one; 128^3 and 64^3 volumes are far above it)
 MIN_POINTS_PER_PART = 2**14
 
 
