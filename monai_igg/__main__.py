@@ -98,7 +98,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--num-steps", type=_positive_int, default=None,
         help="time steps of the geodesic (default: CFL rule, ceil(max|v0| / courant) in [4, --max-steps])",
     )
-    reg.add_argument("--courant", type=_positive_float, default=0.5, help="voxels per time step of the CFL rule")
+    reg.add_argument(
+        "--courant", type=_positive_float, default=None,
+        help="voxels per time step of the CFL rule (default: 1 for --method rk4 and flash, 0.5 for euler, lagrangian)",
+    )
     reg.add_argument("--max-steps", type=_positive_int, default=64, help="most time steps of the CFL rule")
     reg.add_argument(
         "--method", default="rk4", choices=["euler", "rk4", "lagrangian", "flash"],

@@ -21,7 +21,7 @@ from monai_igg.geodesic import (
     warp,
 )
 from monai_igg.geodesic.optimizers import TrialRejected, minimize_lbfgs
-from monai_igg.geodesic.registration_schedule import level_metric, level_shapes
+from monai_igg.geodesic.registration_schedule import COURANT_BY_METHOD, level_metric, level_shapes
 
 METRIC = FluidMetric()
 
@@ -42,8 +42,9 @@ def _residual(res, src, tgt) -> float:
 
 def test_cfl_rule_steps_grow_with_speed():
     v = METRIC.random_velocity(1, (16, 16), 1.0, generator=torch.Generator().manual_seed(0))
-    steps = [cfl_num_steps(a * v) for a in (1.0, 4.0, 16.0)]
+    steps = [cfl_num_steps(a * v, courant=0.5) for a in (1.0, 4.0, 16.0)]
     assert steps == [4, 8, 32]  # ceil(max|v| / 0.5), at least 4
+    assert [cfl_num_steps(a * v) for a in (1.0, 4.0, 16.0)] == [4, 4, 16]  # the default: RK4's 1 voxel per step
     assert cfl_num_steps(100 * v) == 64 and cfl_num_steps(3.0, courant=0.25) == 12
     with pytest.raises(ValueError, match="courant"):
         cfl_num_steps(v, courant=0.0)
@@ -60,6 +61,10 @@ def test_cfl_rule_in_register_follows_the_result():
         assert res.num_steps == cfl_num_steps(res.v0)
         assert res.velocities.shape[1] == res.num_steps + 1
     assert large.num_steps > small.num_steps
+    # the Courant number follows the integrator: forward Euler keeps half a voxel per step
+    euler = register(src, tgt, METRIC, sigma=0.01, max_iter=15, method="euler")
+    assert euler.num_steps == cfl_num_steps(euler.v0, courant=COURANT_BY_METHOD["euler"])
+    assert COURANT_BY_METHOD["euler"] < COURANT_BY_METHOD["rk4"] and euler.num_steps > cfl_num_steps(euler.v0)
 
 
 def test_size_rules():
@@ -172,21 +177,37 @@ def test_default_tol_stops_early_at_the_same_accuracy():
     assert errors[0] < 1.1 * errors[1]
 
 
-def test_folding_retry_reports_what_changed():
-    # A very rough metric and a tiny sigma fold; the retries halve the Courant number (more steps). Where the fold
-    # appears is chaotic in the pair's rounding for smaller displacements: this pair folds with either coadjoint
-    # kernel (eager, fused).
-    src, tgt, _ = _pair((16, 16), 3.0, seed=6)
-    rough = FluidMetric(alpha=0.01, power=1.0)
-    base = register(src, tgt, rough, sigma=1e-3, max_iter=40, fold_retries=0)
-    assert float(base.detjac.min()) <= 0 and base.retries == []
-    res = register(src, tgt, rough, sigma=1e-3, max_iter=40, fold_retries=2)
-    assert 1 <= len(res.retries) <= 2 and "courant" in res.retries[0]
-    assert res.num_steps > base.num_steps
-    assert len(res.iterations) == 1 + len(res.retries)
-    # with the metric left to the rule, the retry also widens the kernel, which removes the folds
-    auto = register(src, tgt, None, sigma=1e-3, max_iter=40, courant=4.0, max_steps=4)
-    assert float(auto.detjac.min()) > 0 or auto.retries
+def test_folding_retry_reports_what_changed(monkeypatch):
+    # Whether a registration folds is chaotic in its rounding (another CPU or thread count turns a small fold into
+    # none), so the fold is made certain: the first ``folds`` results report min DetJac <= 0.
+    import monai_igg.geodesic.lddmm as lddmm
+
+    real = lddmm.jacobian_determinant
+    src, tgt, _ = _pair((24, 24), 5.0)
+
+    def run(folds, **kwargs):
+        calls = []
+
+        def folding(phi):
+            calls.append(1)
+            det = real(phi)
+            return det - 2.0 * float(det.max()) if len(calls) <= folds else det
+
+        monkeypatch.setattr(lddmm, "jacobian_determinant", folding)
+        return register(src, tgt, sigma=0.01, max_iter=15, **kwargs)
+
+    base = run(1, metric=METRIC, fold_retries=0)
+    assert float(base.detjac.min()) <= 0 and base.retries == []  # returned as it is
+    res = run(1, metric=METRIC, fold_retries=2)
+    assert res.retries == ["min DetJac " + res.retries[0].split("DetJac ")[1].split(" ")[0]
+                           + " <= 0: registered again with courant 1 -> 0.5"]
+    assert float(res.detjac.min()) > 0 and len(res.iterations) == 2
+    assert res.num_steps == cfl_num_steps(res.v0, courant=0.5) > cfl_num_steps(res.v0)  # half the step: more steps
+    # at most fold_retries, each halving again; with the metric left to the rule, the kernel widens too
+    auto = run(5, metric=None, fold_retries=2)
+    assert len(auto.retries) == 2 and float(auto.detjac.min()) <= 0
+    assert "courant 1 -> 0.5, alpha 3 -> 12" in auto.retries[0] and "courant 0.5 -> 0.25" in auto.retries[1]
+    assert auto.metric.alpha == 48.0
 
 
 @pytest.mark.parametrize("shape", [(12, 10), (6, 8, 6)])

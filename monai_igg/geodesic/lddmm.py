@@ -15,7 +15,8 @@ scaled (the Sobolev-gradient trick); on top of it, by default:
 - L-BFGS with a strong Wolfe line search whose trial points are kept inside the integrator's stable
   range (see :mod:`~monai_igg.geodesic.optimizers`), stopped when an iteration gains less than ``tol``;
 - a CFL rule for the time grid: ``T = ceil(max|v0| / courant)`` steps, so that no step moves a particle
-  more than ``courant`` (0.5) voxels; re-evaluated at every energy evaluation;
+  more than ``courant`` voxels (1 for RK4 and FLASH, 0.5 for Euler and the semi-Lagrangian scheme:
+  :data:`~monai_igg.geodesic.registration_schedule.COURANT_BY_METHOD`); re-evaluated at every energy evaluation;
 - a kernel width that follows the image size (when ``metric`` is None,
   :func:`~monai_igg.geodesic.registration_schedule.default_metric`);
 - a folded result (``min det D phi_1 <= 0``) is registered again with half the Courant number and,
@@ -57,7 +58,7 @@ from .interpolation import compose, warp
 from .metric import FluidMetric
 from .optimizers import Diverged, TrialRejected, minimize_adam, minimize_lbfgs
 from .registration_schedule import (
-    COURANT,
+    COURANT_BY_METHOD,
     MAX_STEPS,
     MIN_STEPS,
     STABLE_DISPLACEMENT_PER_STEP,
@@ -270,7 +271,7 @@ def register(
     optimizer: str | None = None,
     levels: int | None = None,
     modes: int | Sequence[int] | None = None,
-    courant: float = COURANT,
+    courant: float | None = None,
     max_steps: int = MAX_STEPS,
     fold_retries: int = 2,
     checkpoint: bool | int | None = None,
@@ -306,7 +307,9 @@ def register(
             (at most 4 levels).
         modes: Fourier modes per axis of the unknown on the finest grid (an int or one per axis, made odd;
             >= the side: all); None: the modes ``K^(1/2)`` passes at >= 1 % of its gain.
-        courant: voxels per time step of the CFL rule (used when ``num_steps`` is None).
+        courant: voxels per time step of the CFL rule (used when ``num_steps`` is None); None: the integrator's
+            entry of :data:`~monai_igg.geodesic.registration_schedule.COURANT_BY_METHOD` (1 for ``"rk4"`` and
+            ``"flash"``, 0.5 for ``"euler"`` and ``"lagrangian"``).
         max_steps: most time steps of the CFL rule.
         fold_retries: how often a folded result is registered again with half the Courant number (when
             ``num_steps`` is None) and a 4x ``alpha`` (when ``metric`` is None); 0 returns it as it is.
@@ -368,6 +371,7 @@ def register(
         raise ValueError(f"`method` must be one of {SHOOTING_METHODS + BAND_SHOOTING_METHODS}, got {method!r}.")
     if num_steps is not None and (isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1):
         raise ValueError(f"`num_steps` must be None or an integer >= 1, got {num_steps!r}.")
+    courant = COURANT_BY_METHOD[method] if courant is None else courant
     check_positive(courant, "courant")
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < MIN_STEPS:
         raise ValueError(f"`max_steps` must be an integer >= {MIN_STEPS}, got {max_steps!r}.")
@@ -529,7 +533,10 @@ def register(
             v, trace, modes_used = optimise(v, lvl_metric, shape, src, tgt, cfl)
             converged = record(trace)
             if shape != spatial:
-                with torch.no_grad():
+                # the coarse level's end point, for the history: an intermediate like the trial points, so only
+                # the final geodesic warns of its drift
+                with torch.no_grad(), warnings.catch_warnings():
+                    warnings.simplefilter("ignore", EnergyDriftWarning)
                     lvl_modes = _band_of(modes_used, shape)
                     total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps_for(v, cfl),
                                                       _level_method(method, lvl_modes, shape), modes=lvl_modes)

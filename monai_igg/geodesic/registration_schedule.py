@@ -26,6 +26,7 @@ from .spectral import fourier_upsample
 
 __all__ = [
     "COURANT",
+    "COURANT_BY_METHOD",
     "MIN_STEPS",
     "MAX_STEPS",
     "REFERENCE_SIZE",
@@ -43,8 +44,15 @@ __all__ = [
     "resample_velocity",
 ]
 
-# Voxels a particle may move per time step under the default rule (accurate, far from the limit).
-COURANT = 0.5
+# Voxels a particle may move per time step under the default rule (accurate, far from the limit), per integrator.
+# RK4, on the grid or on the band ("flash"), is stable up to |lambda dt| = 2.83 on the imaginary axis, about 2.8
+# voxels per step: 1 voxel keeps a margin of almost 3. On the demo and B-spline pairs of the registration
+# benchmark, developed on and held out, 1 gave the residual of 0.5 or a lower one and its error of phi_1^-1 within
+# 3 %, in 1.1-2x less time (fewer steps per evaluation). Euler and the semi-Lagrangian scheme, not measured so,
+# keep 0.5 (docs/geodesic_contract.md).
+COURANT_BY_METHOD = {"rk4": 1.0, "flash": 1.0, "euler": 0.5, "lagrangian": 0.5}
+#: the default of :func:`cfl_num_steps`: RK4's entry of :data:`COURANT_BY_METHOD`
+COURANT = COURANT_BY_METHOD["rk4"]
 MIN_STEPS = 4
 MAX_STEPS = 64
 # The grid on which the paper's alpha = 3 voxels^2 was chosen (the 64^2 demo).
