@@ -19,6 +19,7 @@ monai_igg the mean error of ``phi_1^-1`` against the ground truth (voxels).
     python benchmarks/registration.py                    # 2D demo pairs and the B-spline pair
     python benchmarks/registration.py --cases 3d64       # one case
     python benchmarks/registration.py --mni3d            # adds the 104^3 MNI grid (minutes)
+    python benchmarks/registration.py --cases 3d64 --no-flash --no-baseline   # the default and ANTs only
     python benchmarks/registration.py --memory 64        # peak RSS of one energy + gradient at 64^3,
                                                          # plain vs checkpointed shooting
 
@@ -175,6 +176,7 @@ def main(argv=None):
     parser.add_argument("--displacements", default="3,6", help="max speed of the demo geodesics (voxels)")
     parser.add_argument("--mni3d", action="store_true", help="add the MNI 2 mm 3D grid")
     parser.add_argument("--no-baseline", action="store_true", help="skip the previous defaults")
+    parser.add_argument("--no-flash", action="store_true", help="skip register(method='flash')")
     parser.add_argument("--memory", type=int, default=0, help="only the checkpointing memory probe at this 3D size")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -205,11 +207,12 @@ def main(argv=None):
             _row(label, "new", new, old)
             if old:
                 _row(label, "old", old)
-            flash = run_monai(src, tgt, phi_inv, old=False, method="flash")
-            _row(label, "new flash", flash)
-            print(f"{'':<14} flash / rk4 (new): time x{flash['time'] / new['time']:.2f}, phi^-1 difference "
-                  f"{float((flash['phi_inv'] - new['phi_inv']).norm() / new['phi_inv'].norm()):.2%} of rk4's "
-                  "displacement", flush=True)
+            if not args.no_flash:
+                flash = run_monai(src, tgt, phi_inv, old=False, method="flash")
+                _row(label, "new flash", flash)
+                print(f"{'':<14} flash / rk4 (new): time x{flash['time'] / new['time']:.2f}, phi^-1 difference "
+                      f"{float((flash['phi_inv'] - new['phi_inv']).norm() / new['phi_inv'].norm()):.2%} of rk4's "
+                      "displacement", flush=True)
             ants_res = run_ants(src, tgt)
             if ants_res:
                 _row(label, "ANTs SyN", ants_res)
