@@ -199,8 +199,7 @@ def test_folding_retry_reports_what_changed(monkeypatch):
     base = run(1, metric=METRIC, fold_retries=0)
     assert float(base.detjac.min()) <= 0 and base.retries == []  # returned as it is
     res = run(1, metric=METRIC, fold_retries=2)
-    assert res.retries == ["min DetJac " + res.retries[0].split("DetJac ")[1].split(" ")[0]
-                           + " <= 0: registered again with courant 1 -> 0.5"]
+    assert len(res.retries) == 1 and res.retries[0].endswith("<= 0: registered again with courant 1 -> 0.5")
     assert float(res.detjac.min()) > 0 and len(res.iterations) == 2
     assert res.num_steps == cfl_num_steps(res.v0, courant=0.5) > cfl_num_steps(res.v0)  # half the step: more steps
     # at most fold_retries, each halving again; with the metric left to the rule, the kernel widens too

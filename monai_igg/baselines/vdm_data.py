@@ -38,7 +38,7 @@ from monai_igg.geodesic import (
     shoot,
     warp,
 )
-from monai_igg.geodesic.registration_schedule import COURANT_BY_METHOD
+from monai_igg.geodesic.registration_schedule import COURANT, COURANT_BY_METHOD
 from monai_igg.networks.covariates import CovariateSpec
 
 __all__ = ["geodesic_frames", "GeodesicFramesd", "frame_dataset", "FRAMES"]
@@ -82,7 +82,8 @@ def geodesic_frames(source: torch.Tensor, v0: torch.Tensor, metric: FluidMetric,
     # ``register``, and keep every r-th map, so that the frames stay at t_k = k / T
     v0 = v0.to(source.dtype)
     t = int(num_steps)
-    r = max(1, math.ceil(cfl_num_steps(v0, COURANT_BY_METHOD.get(method, 0.5), min_steps=1) / t))
+    # (an unknown method fails in shoot, with its own message)
+    r = max(1, math.ceil(cfl_num_steps(v0, COURANT_BY_METHOD.get(method, COURANT), min_steps=1) / t))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", EnergyDriftWarning)  # measured below, with a message about the frames
         vs = shoot(v0, metric, num_steps=t * r, method=method)
