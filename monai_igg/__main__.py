@@ -16,10 +16,11 @@ input, or whose path is an existing directory, are refused before anything is wr
 with DetJac <= 0; also under its older name ``folding_fraction``), ``folded_voxels`` and
 ``detjac_min``.
 
-Defaults follow the image: the kernel width ``alpha = 3 max(1, N / 64)^2`` for an ``N``-voxel side, a
-coarse-to-fine pyramid down to 32 voxels, only the Fourier modes of the unknown that the kernel passes,
-L-BFGS stopped on convergence, and ``T = ceil(max|v0| / 0.5)`` time steps (no step moves a particle
-more than half a voxel). A folded result is registered again with more steps and a smoother kernel
+Defaults follow the image: the kernel width ``alpha = 3 max(1, N / 64)^2`` for an ``N``-voxel side, the
+image's grid (``--levels`` adds a coarse-to-fine pyramid), only the Fourier modes of the unknown that the kernel
+passes, L-BFGS stopped on convergence, and ``T = ceil(max|v0| / courant)`` time steps (no step moves a particle
+more than ``courant`` voxels: 1 for ``rk4`` and ``flash``, 0.5 for ``euler`` and ``lagrangian``). A folded
+result is registered again with more steps and a smoother kernel
 (``--fold-retries``); if it still folds, the run ends with status 3, never as "registered".
 
 Exit status: 0 registered; 3 registered but folded (some DetJac <= 0: the map is not a
@@ -118,7 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     reg.add_argument("--lr", type=_positive_float, default=None, help="Adam learning rate on the whitened v0 (0.05)")
     reg.add_argument(
-        "--levels", type=_positive_int, default=None, help="coarse-to-fine levels (default: halve down to 32 voxels)"
+        "--levels", type=_positive_int, default=None,
+        help="coarse-to-fine pyramid levels, each halving the grid (default: 1, the image's grid)",
     )
     reg.add_argument(
         "--modes", type=_positive_int, default=None,

@@ -10,6 +10,7 @@ import torch
 
 from monai_igg.geodesic import (
     FluidMetric,
+    NonFiniteError,
     cfl_num_steps,
     default_levels,
     default_metric,
@@ -100,7 +101,7 @@ def test_band_limited_unknown_stays_in_the_band():
 @pytest.mark.slow
 def test_multiresolution_recovers_the_geodesic():
     src, tgt, v_true = _pair((64, 64), 3.0, seed=1)
-    res = register(src, tgt, METRIC, sigma=0.005)
+    res = register(src, tgt, METRIC, sigma=0.005, levels=default_levels((64, 64)))
     assert len(res.iterations) == 2  # 32^2 then 64^2
     assert _residual(res, src, tgt) < 0.1
     assert float((res.v0 - v_true).norm() / v_true.norm()) < 0.3
@@ -207,6 +208,36 @@ def test_folding_retry_reports_what_changed(monkeypatch):
     assert len(auto.retries) == 2 and float(auto.detjac.min()) <= 0
     assert "courant 1 -> 0.5, alpha 3 -> 12" in auto.retries[0] and "courant 0.5 -> 0.25" in auto.retries[1]
     assert auto.metric.alpha == 48.0
+
+
+def test_fold_retry_starts_afresh_when_the_folded_v0_does_not_shoot(monkeypatch):
+    # The folded v0 is the retry's starting point, but under the 4x wider kernel its momentum L v0 is rougher and
+    # its geodesic can diverge (seen on a 10-voxel 64^2 pair): the retry must then start from v0 = 0, not fail
+    # with an error about a `v0_init` the user never gave.
+    import monai_igg.geodesic.lddmm as lddmm
+
+    real_det, real_energy = lddmm.jacobian_determinant, lddmm.registration_energy
+    src, tgt, _ = _pair((24, 24), 5.0)
+    folds, starts = [], []
+
+    def folding(phi):
+        folds.append(1)
+        det = real_det(phi)
+        return det - 2.0 * float(det.max()) if len(folds) == 1 else det
+
+    def energy(v, source, target, metric, *args, **kwargs):
+        if metric.alpha == 12.0 and not starts:  # the retry's first evaluation: its starting point
+            starts.append(float(v.detach().abs().max()))
+            raise NonFiniteError("shoot('rk4') produced non-finite values")
+        return real_energy(v, source, target, metric, *args, **kwargs)
+
+    monkeypatch.setattr(lddmm, "jacobian_determinant", folding)
+    monkeypatch.setattr(lddmm, "registration_energy", energy)
+    res = register(src, tgt, sigma=0.01, max_iter=15, levels=1)
+    assert starts[0] > 0  # the retry did start from the folded v0 first
+    assert len(res.retries) == 1 and "alpha 3 -> 12, from v0 = 0" in res.retries[0]
+    assert float(res.detjac.min()) > 0 and len(res.iterations) == 2 and res.metric.alpha == 12.0
+    assert _residual(res, src, tgt) < 0.5
 
 
 @pytest.mark.parametrize("shape", [(12, 10), (6, 8, 6)])

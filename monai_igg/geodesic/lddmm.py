@@ -8,8 +8,10 @@ with autograd through :func:`shoot`, :func:`integrate` and :func:`warp`. The unk
 ``v0 = K^(1/2) w``, so the prior term is ``||w||^2`` and every Fourier mode of the unknown is equally
 scaled (the Sobolev-gradient trick); on top of it, by default:
 
-- coarse to fine: the pair is registered on a pyramid of grids (each side halved, down to 32 voxels),
-  the metric rescaled to each grid, and ``v0`` carried to the next grid by Fourier interpolation;
+- one grid, the image's: the whitened, band-limited unknown makes the first iterations move the smooth part of
+  ``v0`` already, and a coarse-to-fine pyramid (``levels > 1``: each side halved, the metric rescaled to each grid,
+  ``v0`` carried to the next grid by Fourier interpolation) measured no better and up to 2.5x slower (see
+  ``levels`` in :func:`register`);
 - band-limited unknown: only the Fourier modes of ``w`` that ``K^(1/2)`` does not damp below 1 % are
   optimised (:func:`~monai_igg.geodesic.registration_schedule.default_modes`);
 - L-BFGS with a strong Wolfe line search whose trial points are kept inside the integrator's stable
@@ -65,7 +67,6 @@ from .registration_schedule import (
     BandLimited,
     cfl_num_steps,
     check_modes,
-    default_levels,
     default_metric,
     fft_size,
     level_metric,
@@ -202,7 +203,7 @@ def registration_energy(
 def _register_padded(source, target, v0_init, levels, kwargs: dict) -> RegistrationResult:
     """:func:`register` ``(fft_pad=True)``: on the grid padded to :func:`fft_size`, the fields cropped back."""
     spatial = tuple(int(n) for n in source.shape[2:])
-    lv = default_levels(spatial) if levels is None else levels
+    lv = 1 if levels is None else levels
     multiple = 2 ** (lv - 1) if isinstance(lv, int) and not isinstance(lv, bool) and lv >= 1 else 1
     padded = tuple(fft_size(n, multiple) for n in spatial)
     if padded == spatial:
@@ -303,8 +304,13 @@ def register(
         patience: Adam iterations without improvement before stopping.
         progress: show a tqdm progress bar with the current energy.
         optimizer: ``"lbfgs"`` or ``"adam"``; None: ``"adam"`` if ``lr`` is given, else ``"lbfgs"``.
-        levels: pyramid levels (1: the full grid only); None: halve while the smallest side stays >= 32
-            (at most 4 levels).
+        levels: coarse-to-fine pyramid levels (1: the image's grid only); None: 1. ``default_levels(S)`` gives
+            the pyramid that halves the grid while its smallest side stays >= 32. Against that pyramid, on the 2D
+            demo pairs of 3, 6 and 10 voxels at 64^2 and 128^2 (seeds 0-2), the 257 x 221 B-spline pairs (seeds
+            0-2) and the 64^3 pairs of 3 and 6 voxels (seeds 0-1), one level's residual and error of ``phi_1^-1``
+            were lower or within 5 % on all 25 pairs, and 1.2-3.8x lower in residual on the 10-voxel pairs and the
+            6-voxel 64^3 pairs, where the pyramid's coarse levels stalled or its result folded (a retry on 5 pairs,
+            against 1). It took 1.2-3.6x less time on 23 pairs.
         modes: Fourier modes per axis of the unknown on the finest grid (an int or one per axis, made odd;
             >= the side: all); None: the modes ``K^(1/2)`` passes at >= 1 % of its gain.
         courant: voxels per time step of the CFL rule (used when ``num_steps`` is None); None: the integrator's
@@ -379,7 +385,7 @@ def register(
         raise ValueError(f"`fold_retries` must be an integer >= 0, got {fold_retries!r}.")
     spatial = tuple(int(s) for s in source.shape[2:])
     if levels is None:
-        levels = default_levels(spatial)
+        levels = 1
     if isinstance(levels, bool) or not isinstance(levels, int) or levels < 1:
         raise ValueError(f"`levels` must be None or an integer >= 1, got {levels!r}.")
     if 2 ** (levels - 1) > min(spatial):
@@ -570,7 +576,14 @@ def register(
             fine_metric = FluidMetric(alpha=4.0 * old, gamma=fine_metric.gamma, power=fine_metric.power)
             what.append(f"alpha {old:g} -> {fine_metric.alpha:g}")
         retries.append(f"min DetJac {float(detjac.min()):.3g} <= 0: registered again with " + ", ".join(what))
-        v0, trace, modes_used = optimise(v0, fine_metric, spatial, source, target, cfl)
+        try:
+            v0, trace, modes_used = optimise(v0, fine_metric, spatial, source, target, cfl)
+        except NonFiniteError as err:
+            if err.parameter != "v0_init":
+                raise
+            # the folded v0 need not shoot under the wider kernel (its momentum L v0 is rougher): start afresh
+            retries[-1] += ", from v0 = 0 (the folded v0 did not shoot with them)"
+            v0, trace, modes_used = optimise(torch.zeros_like(v0), fine_metric, spatial, source, target, cfl)
         converged = record(trace)
         vs, phi, phi_inv, detjac, steps = finish(v0, fine_metric, cfl)
 
