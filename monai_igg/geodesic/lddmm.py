@@ -305,12 +305,10 @@ def register(
         progress: show a tqdm progress bar with the current energy.
         optimizer: ``"lbfgs"`` or ``"adam"``; None: ``"adam"`` if ``lr`` is given, else ``"lbfgs"``.
         levels: coarse-to-fine pyramid levels (1: the image's grid only); None: 1. ``default_levels(S)`` gives
-            the pyramid that halves the grid while its smallest side stays >= 32. Against that pyramid, on the 2D
-            demo pairs of 3, 6 and 10 voxels at 64^2 and 128^2 (seeds 0-2), the 257 x 221 B-spline pairs (seeds
-            0-2) and the 64^3 pairs of 3 and 6 voxels (seeds 0-1), one level's residual and error of ``phi_1^-1``
-            were lower or within 5 % on all 25 pairs, and 1.2-3.8x lower in residual on the 10-voxel pairs and the
-            6-voxel 64^3 pairs, where the pyramid's coarse levels stalled or its result folded (a retry on 5 pairs,
-            against 1). It took 1.2-3.6x less time on 23 pairs.
+            the pyramid that halves the grid while its smallest side stays >= 32. Against that pyramid, on 25 demo
+            and B-spline pairs of 64^2 to 257 x 221 and 64^3, one level's residual and error of ``phi_1^-1`` were
+            lower or within 5 % on every pair and 1.2-3.8x lower in residual on the largest deformations, in
+            1.2-3.6x less time on 23 pairs (``docs/performance.md``).
         modes: Fourier modes per axis of the unknown on the finest grid (an int or one per axis, made odd;
             >= the side: all); None: the modes ``K^(1/2)`` passes at >= 1 % of its gain.
         courant: voxels per time step of the CFL rule (used when ``num_steps`` is None); None: the integrator's
@@ -324,8 +322,8 @@ def register(
         fft_pad: pad the grid at its high end (the border replicated; ``v0_init`` with zeros) to a size whose FFTs
             are fast (:func:`~monai_igg.geodesic.registration_schedule.fft_size`, a multiple of
             ``2^(levels - 1)``), register there and crop every field back to ``S``. Sizes with large prime factors
-            make every FFT slow: a 257 x 221 slice took 3.1 s instead of 7.6 s, with the residual 0.289 instead
-            of 0.284. The result is the geodesic of the padded torus: ``energy`` and ``image_error`` include the
+            make every FFT slow: a 257 x 221 slice took 3.3 s instead of 7.6 s, with the residual 0.289 instead
+            of 0.285. The result is the geodesic of the padded torus: ``energy`` and ``image_error`` include the
             margin, and ``shoot(result.v0)`` on ``S`` is not the same path.
 
     Returns:
