@@ -143,6 +143,50 @@ def test_lbfgs_never_evaluates_a_point_twice():
     assert float(rosenbrock(x.detach())) < 0.5 * 9.0  # 9 at the start
 
 
+def test_lbfgs_first_step_sets_the_first_trial():
+    # On a large unknown torch's first trial, 1 / |g|_1, is tiny and the line search extrapolates through several
+    # trials; `first_step` gives its length. On an isotropic quadratic the exact step along -g is 1 / (2 a).
+    a, target = 3.0, torch.linspace(-1.0, 1.0, 400, dtype=torch.float64)
+    runs = {}
+    for given in (False, True):
+        points: list = []
+
+        def quadratic(y, points=points):
+            points.append(y.detach().clone())
+            return a * (y - target).square().sum()
+
+        x = torch.zeros(400, dtype=torch.float64, requires_grad=True)
+        step = (lambda g: 0.5 / a) if given else None
+        trace = minimize_lbfgs(x, quadratic, max_iter=20, tol=1e-9, scale=1.0, first_step=step)
+        runs[given] = (trace, points, x.detach())
+    trace, points, x = runs[True]
+    grad0 = -2.0 * a * target  # at y = 0
+    assert torch.allclose(points[1], -grad0 / (2.0 * a))  # the first trial is the given step: the minimum itself
+    assert torch.allclose(x, target) and torch.allclose(runs[False][2], target, atol=1e-6)
+    assert trace.evaluations < runs[False][0].evaluations
+    assert all(not torch.equal(p, q) for i, p in enumerate(points) for q in points[:i])  # nothing evaluated twice
+
+
+def test_register_first_trial_moves_v0_by_one_voxel(monkeypatch):
+    import monai_igg.geodesic.lddmm as lddmm
+
+    real, speeds = lddmm.registration_energy, []
+
+    def energy(v, *args, **kwargs):
+        speeds.append(float(v.detach().square().sum(1).sqrt().max()))
+        return real(v, *args, **kwargs)
+
+    monkeypatch.setattr(lddmm, "registration_energy", energy)
+    src, tgt, _ = _pair((32, 32), 3.0, seed=2)
+    register(src, tgt, METRIC, sigma=0.01, max_iter=3)
+    assert speeds[0] == 0.0 and speeds[1] == pytest.approx(lddmm.FIRST_TRIAL_VOXELS, rel=1e-4)
+    # from a given v0 the optimiser's own first trial is kept
+    speeds.clear()
+    v0 = 0.5 * torch.ones(1, 2, 32, 32)
+    register(src, tgt, METRIC, sigma=0.01, max_iter=3, v0_init=v0)
+    assert speeds[1] == pytest.approx(0.5 * math.sqrt(2.0), rel=1e-2)  # torch's tiny trial: v0 barely moves
+
+
 def test_lbfgs_register_rejects_unstable_trials_and_converges():
     # One RK4 time step resolves at most 2 voxels, the pair needs 3: the line search overshoots past 2.
     src, tgt, _ = _pair((32, 32), 3.0, seed=2)

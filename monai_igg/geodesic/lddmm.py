@@ -82,6 +82,8 @@ OPTIMIZERS = ("lbfgs", "adam")
 CHECKPOINT_VOXELS = 2**20
 #: default ``tol`` of L-BFGS (see :func:`register`)
 LBFGS_TOL = 3e-3
+#: from ``v0 = 0``, the largest speed (voxels) of the first L-BFGS trial ``v0``
+FIRST_TRIAL_VOXELS = 1.0
 
 
 @dataclass
@@ -497,8 +499,16 @@ def register(
                 # tol is relative to the unregistered mismatch of the level, not to the level's starting
                 # energy: a fine level that starts from the coarse solution must not iterate longer.
                 unregistered = float((src - tgt).square().sum()) / sigma2
+
+                def first_step(grad: torch.Tensor) -> float:
+                    # from v0 = 0 the first trial moves v0 by FIRST_TRIAL_VOXELS at most (torch's default trial,
+                    # 1 / |g|_1, moved it by 1e-3 voxels, and its line search took 6 evaluations to bracket)
+                    speed = _max_norm(lvl_metric.apply(band.to_field(grad), -0.5))
+                    return FIRST_TRIAL_VOXELS / speed if speed > 0 else 0.0
+
                 trace = minimize_lbfgs(
-                    x, energy, max_iter, tol, scale=unregistered, geodesic_errors=(NonFiniteError,), progress=progress
+                    x, energy, max_iter, tol, scale=unregistered, geodesic_errors=(NonFiniteError,), progress=progress,
+                    first_step=first_step if not bool(v_start.any()) else None,
                 )
             else:
                 trace = minimize_adam(x, energy, max_iter, tol, lr, patience, (NonFiniteError,), progress)
