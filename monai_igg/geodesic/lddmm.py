@@ -10,12 +10,13 @@ scaled (the Sobolev-gradient trick); on top of it, by default:
 
 - one grid, the image's: the whitened, band-limited unknown makes the first iterations move the smooth part of
   ``v0`` already, and a coarse-to-fine pyramid (``levels > 1``: each side halved, the metric rescaled to each grid,
-  ``v0`` carried to the next grid by Fourier interpolation) measured no better and up to 2.5x slower (see
+  ``v0`` carried to the next grid by Fourier interpolation) measured no better and up to 3.6x slower (see
   ``levels`` in :func:`register`);
 - band-limited unknown: only the Fourier modes of ``w`` that ``K^(1/2)`` does not damp below 1 % are
   optimised (:func:`~monai_igg.geodesic.registration_schedule.default_modes`);
 - L-BFGS with a strong Wolfe line search whose trial points are kept inside the integrator's stable
-  range (see :mod:`~monai_igg.geodesic.optimizers`), stopped when an iteration gains less than ``tol``;
+  range (see :mod:`~monai_igg.geodesic.optimizers`), stopped when an iteration gains less than ``tol``; from
+  ``v0 = 0`` its first trial is the ``v0`` of largest speed :data:`FIRST_TRIAL_VOXELS` (1 voxel) along ``-grad``;
 - a CFL rule for the time grid: ``T = ceil(max|v0| / courant)`` steps, so that no step moves a particle
   more than ``courant`` voxels (1 for RK4 and FLASH, 0.5 for Euler and the semi-Lagrangian scheme:
   :data:`~monai_igg.geodesic.registration_schedule.COURANT_BY_METHOD`); re-evaluated at every energy evaluation;
@@ -501,8 +502,8 @@ def register(
                 unregistered = float((src - tgt).square().sum()) / sigma2
 
                 def first_step(grad: torch.Tensor) -> float:
-                    # from v0 = 0 the first trial moves v0 by FIRST_TRIAL_VOXELS at most (torch's default trial,
-                    # 1 / |g|_1, moved it by 1e-3 voxels, and its line search took 6 evaluations to bracket)
+                    # from v0 = 0 the first trial's max|v0| is FIRST_TRIAL_VOXELS (torch's default trial, 1 / |g|_1,
+                    # gave 1e-3 voxels on a 64^2 pair, and its line search took 6 evaluations to bracket)
                     speed = _max_norm(lvl_metric.apply(band.to_field(grad), -0.5))
                     return FIRST_TRIAL_VOXELS / speed if speed > 0 else 0.0
 

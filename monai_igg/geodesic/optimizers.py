@@ -103,9 +103,9 @@ def minimize_lbfgs(
         scale: the energy unit of ``tol`` and of the barrier (> 0); None: the energy at the starting point.
         geodesic_errors: exceptions of ``energy`` that mean "this point does not integrate".
         progress: show a tqdm bar of the evaluations.
-        first_step: ``grad -> t``, the length of the first iteration's first trial ``x - t grad`` (``grad``
-            the gradient of ``energy / scale`` at the start); None: torch's ``min(1, 1 / |grad|_1)``, which on a large unknown is tiny,
-            so that the line search extrapolates through several trials first.
+        first_step: ``grad -> t``, the length of the first iteration's first trial ``x - t grad`` (``grad`` the
+            gradient of ``energy / scale`` at the start); None: torch's ``min(1, 1 / |grad|_1)``, which on a large
+            unknown is tiny, so that the line search extrapolates through several trials first.
 
     Returns:
         :class:`OptimisationTrace` (``history`` holds the energy of every accepted-or-tried finite point).
@@ -174,14 +174,16 @@ def minimize_lbfgs(
             closure()  # the starting point, kept: the step's own first evaluation of it is free
         t = float(first_step(x.grad))
         if math.isfinite(t) and t > 0:
-            # torch's first trial is min(1, 1 / |g|_1) * lr along -g; every later iteration's is lr (1)
-            opt.param_groups[0].update(lr=t * max(1.0, float(x.grad.abs().sum())), max_iter=1, max_eval=7)
+            # torch's first trial is min(1, 1 / |g|_1) * lr along -g (|g|_1 over real and imaginary parts); every
+            # later iteration's is lr (1)
+            g = torch.view_as_real(x.grad) if x.grad.is_complex() else x.grad
+            opt.param_groups[0].update(lr=t * max(1.0, float(g.abs().sum())), max_iter=1, max_eval=7)
             opt.step(closure)
             opt.param_groups[0]["lr"] = 1.0
             carried = int(opt.state[x].get("n_iter", 0))
             trace.iterations += carried
     while x.numel() > 0 and trace.iterations < max_iter:
-        todo = min(chunk - carried, max_iter - trace.iterations)
+        todo = min(max(1, chunk - carried), max_iter - trace.iterations)
         carried = 0
         opt.param_groups[0]["max_iter"] = todo
         opt.param_groups[0]["max_eval"] = 2 * todo + 5
