@@ -9,17 +9,18 @@ Pairs:
   ground truth of ``phi_1^-1``).
 
 Four registrations of each pair, in this process, one thread each (``torch.set_num_threads(1)``,
-``ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS=1``): ``register`` with its defaults, ``register`` with the
-previous defaults (Adam, 150 iterations, 10 RK4 steps, one level, every mode: the baseline, printed as
-ratios), ``register(method="flash")`` (trial geodesics on the unknown's band; its time and its ``phi_1^-1``
-against the default's are printed), and ANTs SyN with its defaults (timed: ``ants.registration`` alone).
+``ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS=1``): ``register`` with its defaults (``method="flash"``: trial geodesics on
+the unknown's band where it pays), ``register`` with the previous defaults (Adam, 150 iterations, 10 RK4 steps, one
+level, every mode: the baseline, printed as ratios), ``register(method="rk4")`` (every trial geodesic at full
+resolution; the default's time and ``phi_1^-1`` against it are printed), and ANTs SyN with its defaults (timed:
+``ants.registration`` alone).
 Printed: wall time, residual ``||warped - target|| / ||source - target||``, min DetJac, folded fraction, and for
 monai_igg the mean error of ``phi_1^-1`` against the ground truth (voxels).
 
     python benchmarks/registration.py                    # 2D demo pairs and the B-spline pair
     python benchmarks/registration.py --cases 3d64       # one case
     python benchmarks/registration.py --mni3d            # adds the 104^3 MNI grid (minutes)
-    python benchmarks/registration.py --cases 3d64 --no-flash --no-baseline   # the default and ANTs only
+    python benchmarks/registration.py --cases 3d64 --no-rk4 --no-baseline     # the default and ANTs only
     python benchmarks/registration.py --memory 64        # peak RSS of one energy + gradient at 64^3,
                                                          # plain vs checkpointed shooting
 
@@ -82,14 +83,14 @@ def demo(dims, size, displacement):
     return src, tgt, pair["phi_inv"][-1][None].float()
 
 
-def run_monai(src, tgt, phi_inv_true, old: bool, method: str = "rk4"):
+def run_monai(src, tgt, phi_inv_true, old: bool, method: str | None = None):
     from monai_igg.geodesic import FluidMetric, register
 
     if old:
         kwargs = {"metric": FluidMetric(), "num_steps": 10, "max_iter": 150, "optimizer": "adam", "lr": 0.05,
                   "levels": 1, "modes": max(src.shape[2:]), "tol": 1e-6, "fold_retries": 0, "checkpoint": False}
     else:
-        kwargs = {"method": method}
+        kwargs = {} if method is None else {"method": method}
     t0 = time.perf_counter()
     res = register(src, tgt, sigma=SIGMA, **kwargs)
     wall = time.perf_counter() - t0
@@ -102,7 +103,7 @@ def run_monai(src, tgt, phi_inv_true, old: bool, method: str = "rk4"):
         "folded": float((res.detjac <= 0).float().mean()),
         "phi_inv_error": float(err.mean()),
         "phi_inv_rel": float(err.mean() / phi_inv_true.norm(dim=1).mean()),
-        "info": f"T={res.num_steps} it={res.iterations} modes={list(res.modes)} alpha={res.metric.alpha:g}"
+        "info": f"{res.method} T={res.num_steps} it={res.iterations} modes={list(res.modes)} alpha={res.metric.alpha:g}"
         + (f" retries={len(res.retries)}" if res.retries else ""),
     }
 
@@ -176,7 +177,8 @@ def main(argv=None):
     parser.add_argument("--displacements", default="3,6", help="max speed of the demo geodesics (voxels)")
     parser.add_argument("--mni3d", action="store_true", help="add the MNI 2 mm 3D grid")
     parser.add_argument("--no-baseline", action="store_true", help="skip the previous defaults")
-    parser.add_argument("--no-flash", action="store_true", help="skip register(method='flash')")
+    parser.add_argument("--no-rk4", action="store_true",
+                        help="skip register(method='rk4') (the default shoots on the band where it pays)")
     parser.add_argument("--memory", type=int, default=0, help="only the checkpointing memory probe at this 3D size")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -207,11 +209,11 @@ def main(argv=None):
             _row(label, "new", new, old)
             if old:
                 _row(label, "old", old)
-            if not args.no_flash:
-                flash = run_monai(src, tgt, phi_inv, old=False, method="flash")
-                _row(label, "new flash", flash)
-                print(f"{'':<14} flash / rk4 (new): time x{flash['time'] / new['time']:.2f}, phi^-1 difference "
-                      f"{float((flash['phi_inv'] - new['phi_inv']).norm() / new['phi_inv'].norm()):.2%} of rk4's "
+            if not args.no_rk4:
+                rk4 = run_monai(src, tgt, phi_inv, old=False, method="rk4")
+                _row(label, "new rk4", rk4)
+                print(f"{'':<14} default / rk4: time x{new['time'] / rk4['time']:.2f}, phi^-1 difference "
+                      f"{float((new['phi_inv'] - rk4['phi_inv']).norm() / rk4['phi_inv'].norm()):.2%} of rk4's "
                       "displacement", flush=True)
             ants_res = run_ants(src, tgt)
             if ants_res:

@@ -105,8 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     reg.add_argument("--max-steps", type=_positive_int, default=64, help="most time steps of the CFL rule")
     reg.add_argument(
-        "--method", default="rk4", choices=["euler", "rk4", "lagrangian", "flash"],
-        help="shooting method (flash: trial geodesics on the unknown's Fourier band, faster on large grids)",
+        "--method", default="flash", choices=["euler", "rk4", "lagrangian", "flash"],
+        help="shooting method (default flash: trial geodesics on the unknown's Fourier band where that is cheaper, "
+        "full-resolution rk4 elsewhere; the summary's method says which)",
     )
     reg.add_argument(
         "--optimizer", default=None, choices=["lbfgs", "adam"],
@@ -124,7 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     reg.add_argument(
         "--modes", type=_positive_int, default=None,
-        help="Fourier modes per axis of the unknown (default: those the kernel passes at >= 1 %%)",
+        help="Fourier modes per axis of the unknown (default: those K^(1/2) passes at >= 14 %% of its gain where "
+        "the trial geodesics are shot on the band, >= 1 %% elsewhere)",
     )
     reg.add_argument(
         "--fold-retries", type=int, default=2,
@@ -408,7 +410,7 @@ def _run_register(args) -> dict:
         "sigma": args.sigma,
         "lr": args.lr,
         "num_steps": res.num_steps,
-        "method": args.method,
+        "method": res.method,
         "fft_pad": args.fft_pad,
         "optimizer": args.optimizer or ("adam" if args.lr is not None else "lbfgs"),
         "levels": len(res.iterations) - len(res.retries),

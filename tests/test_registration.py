@@ -277,7 +277,7 @@ def test_fold_retry_starts_afresh_when_the_folded_v0_does_not_shoot(monkeypatch)
 
     monkeypatch.setattr(lddmm, "jacobian_determinant", folding)
     monkeypatch.setattr(lddmm, "registration_energy", energy)
-    res = register(src, tgt, sigma=0.01, max_iter=15, levels=1)
+    res = register(src, tgt, sigma=0.01, max_iter=15, levels=1, method="rk4")
     assert starts[0] > 0  # the retry did start from the folded v0 first
     assert len(res.retries) == 1 and "alpha 3 -> 12, from v0 = 0" in res.retries[0]
     assert float(res.detjac.min()) > 0 and len(res.iterations) == 2 and res.metric.alpha == 12.0
@@ -369,18 +369,45 @@ def test_flash_energy_is_the_rk4_energy_of_a_band_limited_v0():
 def test_flash_register_recovers_the_geodesic_like_rk4():
     from monai_igg.geodesic.lddmm import _shoots_on_band
 
-    src, tgt, v_true = _pair((64, 64), 3.0, seed=1)
-    # 21 modes: the band's padded grid is a quarter of 64^2, so the fine level is shot on the band
-    ref = register(src, tgt, METRIC, sigma=0.005, modes=21)
-    res = register(src, tgt, METRIC, sigma=0.005, method="flash", modes=21)
-    assert _shoots_on_band("flash", res.modes, (64, 64))
-    # where the band is most of the grid, "flash" shoots at full resolution: the same result as rk4
-    assert not _shoots_on_band("flash", (63, 63), (64, 64)) and not _shoots_on_band("rk4", (5, 5), (64, 64))
+    src, tgt, v_true = _pair((32, 32, 32), 2.0, seed=1)
+    # 11 modes: the band's padded grid (16^3) is an eighth of 32^3, so the fine level is shot on the band
+    ref = register(src, tgt, METRIC, sigma=0.005, method="rk4", modes=11)
+    res = register(src, tgt, METRIC, sigma=0.005, method="flash", modes=11)
+    assert _shoots_on_band("flash", res.modes, (32,) * 3) and res.method == "flash" and ref.method == "rk4"
+    # where the band is more than an eighth of the grid, or the grid is small (overhead, not FFTs), "flash" shoots at
+    # full resolution: the same result as rk4
+    assert not _shoots_on_band("flash", (13,) * 3, (32,) * 3) and not _shoots_on_band("rk4", (5,) * 3, (32,) * 3)
+    assert not _shoots_on_band("flash", (21, 21), (128, 128)) and _shoots_on_band("flash", (19, 17), (257, 221))
     assert _residual(res, src, tgt) < 0.1 and float(res.detjac.min()) > 0
     assert float((res.v0 - v_true).norm() / v_true.norm()) < 0.3
     # the same solution within a few percent of the displacement
     diff = float((res.phi_inv[:, -1] - ref.phi_inv[:, -1]).norm() / ref.phi_inv[:, -1].norm())
     assert diff < 0.05, diff
+
+
+def test_default_shoots_on_the_band_where_it_pays_and_is_rk4_elsewhere():
+    """The default ``method="flash"``: a 32^3 level's 14 % band (11 modes, padded to 16^3, an eighth of the grid) is
+    shot on the band and recovers the pair as well as full-resolution RK4; on 64^2 the band would be a quarter of the
+    grid (and 64^2 is below ``MIN_BAND_VOXELS``), and the default is exactly ``method="rk4"`` with the 1 % unknown."""
+    from monai_igg.geodesic.lddmm import _band_of, _shoots_on_band
+    from monai_igg.geodesic.registration_schedule import FLASH_MODES_RTOL
+
+    src, tgt, _ = _pair((64, 64), 3.0, seed=2)
+    auto = register(src, tgt, sigma=0.02)
+    rk4 = register(src, tgt, sigma=0.02, method="rk4")
+    assert auto.method == "rk4" and auto.modes == rk4.modes == default_modes(auto.metric, (64, 64))
+    assert torch.equal(auto.v0, rk4.v0)
+    src, tgt, v_true = _pair((32, 32, 32), 2.0, seed=0)
+    auto = register(src, tgt, sigma=0.02)
+    rk4 = register(src, tgt, sigma=0.02, method="rk4")
+    band = default_modes(auto.metric, (32, 32, 32), rtol=FLASH_MODES_RTOL)
+    assert auto.method == "flash" and auto.modes == band == (11, 11, 11) and rk4.modes == (32, 32, 32)
+    assert _shoots_on_band("flash", _band_of(band, (32,) * 3), (32,) * 3)
+    assert float(auto.detjac.min()) > 0
+    assert _residual(auto, src, tgt) < 1.1 * _residual(rk4, src, tgt)
+    # the band's v0 is the smooth part of rk4's: the same map within a few percent of its displacement
+    diff = float((auto.phi_inv[:, -1] - rk4.phi_inv[:, -1]).norm() / rk4.phi_inv[:, -1].norm())
+    assert diff < 0.1, diff
 
 
 def test_fft_size():

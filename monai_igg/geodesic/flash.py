@@ -19,6 +19,7 @@ restricted to the block, and ``v`` is the inverse FFT (``norm="forward"``) of th
 
 from __future__ import annotations
 
+import itertools
 import math
 import operator
 from collections.abc import Sequence
@@ -105,25 +106,62 @@ def _zeros_along(x: torch.Tensor, axis: int, n: int) -> torch.Tensor:
     return x.new_zeros(shape)
 
 
-# The band <-> spectrum maps below are built of narrow and cat only: writing blocks into a zero tensor in place
-# would make autograd clone the whole spectrum's gradient once per block (measured as a tenth of a 128^3 stage-1
-# step).
+# The band <-> spectrum maps below are copies of rectangular blocks, one per combination of the axes' frequency
+# ranges (k >= 0 and k < 0), as one autograd node each: built of narrow and cat, a map made a full-size
+# intermediate per axis and, in its backward, a zero-filled gradient per narrow (a fifth of a band registration's
+# energy evaluation at 64^3); in-place block writes under autograd would clone the spectrum's gradient per block.
+
+
+def _axis_pairs(m: int, n: int, centred_to_standard: bool) -> list[tuple[int, int, int]]:
+    """``(band start, spectrum start, length)`` runs of one axis between a centred band of ``m`` entries and a
+    standard-order spectrum of ``n`` (entry ``j`` of the band is frequency ``j - m // 2``). ``centred_to_standard``
+    is the direction of :func:`_scatter`, which also places an even band's unpaired ``k = -m/2`` entry; the other
+    direction (:func:`_gather`) leaves it at zero."""
+    neg = m // 2
+    runs = [(neg, 0, m - neg)]  # k = 0 .. m - neg - 1
+    if neg:
+        if centred_to_standard or m % 2:
+            runs.append((0, n - neg, neg))  # k = -neg .. -1
+        elif neg > 1:
+            runs.append((1, n - neg + 1, neg - 1))  # k = -neg + 1 .. -1; the unpaired -neg stays zero
+    return runs
+
+
+def _blocks(per_axis: list[list[tuple[int, int, int]]], lead: int) -> list[tuple[tuple, tuple]]:
+    """Index tuples ``(band block, spectrum block)`` of every combination of the axes' runs."""
+    out = []
+    for combo in itertools.product(*per_axis):
+        band = (slice(None),) * lead + tuple(slice(b, b + length) for b, _, length in combo)
+        spec = (slice(None),) * lead + tuple(slice(q, q + length) for _, q, length in combo)
+        out.append((band, spec))
+    return out
+
+
+class _BlockCopy(torch.autograd.Function):
+    """``out = zeros(shape); out[dst_i] = x[src_i]`` for disjoint blocks; the backward is the same copy reversed."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, shape: tuple, blocks: list) -> torch.Tensor:
+        ctx.in_shape, ctx.blocks = tuple(x.shape), blocks
+        out = x.new_zeros(shape)
+        for src, dst in blocks:
+            out[dst] = x[src]
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        return _BlockCopy.apply(grad, ctx.in_shape, [(dst, src) for src, dst in ctx.blocks]), None, None
 
 
 def _scatter(c: torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
     """Zero-pad a centred band ``(..., *M)`` into the ``rfftn`` half spectrum of grid ``size``."""
     dims = len(size)
-    modes = c.shape[-dims:]
-    # last axis: only k >= 0 (the real inverse FFT supplies the conjugate half)
+    modes = tuple(c.shape[-dims:])
     half = modes[-1] // 2
-    out = c.narrow(-1, half, modes[-1] - half)
-    out = torch.cat([out, _zeros_along(out, -1, size[-1] // 2 + 1 - out.shape[-1])], dim=-1)
-    for d in range(dims - 1):
-        axis, m, n = c.ndim - dims + d, modes[d], size[d]
-        neg = m // 2  # centred entries 0 .. m//2 - 1 hold k = -m//2 .. -1, standard order puts them last
-        parts = [out.narrow(axis, neg, m - neg), _zeros_along(out, axis, n - m), out.narrow(axis, 0, neg)]
-        out = torch.cat(parts, dim=axis)
-    return out
+    # last axis: only k >= 0 (the real inverse FFT supplies the conjugate half)
+    per_axis = [_axis_pairs(m, n, True) for m, n in zip(modes[:-1], size[:-1])] + [[(half, 0, modes[-1] - half)]]
+    shape = (*c.shape[:-dims], *size[:-1], size[-1] // 2 + 1)
+    return _BlockCopy.apply(c, shape, _blocks(per_axis, c.ndim - dims))
 
 
 def _gather(xf: torch.Tensor, modes: tuple[int, ...]) -> torch.Tensor:
@@ -131,16 +169,11 @@ def _gather(xf: torch.Tensor, modes: tuple[int, ...]) -> torch.Tensor:
 
     The unpaired ``k = -M/2`` entry of every even axis is zero (see :func:`_without_unpaired`)."""
     dims = len(modes)
-    out = xf
-    for d, m in enumerate(modes):
-        axis = xf.ndim - dims + d
-        n, neg = out.shape[axis], m // 2
-        if m % 2 == 0 and neg:
-            parts = [_zeros_along(out, axis, 1), out.narrow(axis, n - neg + 1, neg - 1)]
-        else:
-            parts = [out.narrow(axis, n - neg, neg)]
-        out = torch.cat([*parts, out.narrow(axis, 0, m - neg)], dim=axis)
-    return out
+    size = tuple(xf.shape[-dims:])
+    per_axis = [_axis_pairs(m, n, False) for m, n in zip(modes, size)]
+    # the runs map band -> spectrum; gathering copies spectrum -> band
+    blocks = [(spec, band) for band, spec in _blocks(per_axis, xf.ndim - dims)]
+    return _BlockCopy.apply(xf, (*xf.shape[:-dims], *modes), blocks)
 
 
 def _without_unpaired(c: torch.Tensor, modes: tuple[int, ...]) -> torch.Tensor:
@@ -360,10 +393,10 @@ def _coadjoint_band(c: torch.Tensor, ops: _BandOperators) -> torch.Tensor:
         ],
         dim=1,
     )
-    fields = _from_band(spectra, ops.pad)
-    v, m = fields[:, :dims], fields[:, dims : 2 * dims]
-    dv = fields[:, 2 * dims : 2 * dims + dims * dims].reshape(b, dims, dims, *ops.pad)
-    dm = fields[:, 2 * dims + dims * dims :].reshape(b, dims, dims, *ops.pad)
+    # split, not four slices: a slice's backward fills a zero gradient of all 2D + 2D^2 fields, split's one concatenates
+    v, m, dv, dm = _from_band(spectra, ops.pad).split([dims, dims, dims * dims, dims * dims], dim=1)
+    dv = dv.reshape(b, dims, dims, *ops.pad)
+    dm = dm.reshape(b, dims, dims, *ops.pad)
     div = torch.diagonal(dv, dim1=1, dim2=2).sum(-1).unsqueeze(1)  # (B, 1, *P)
     # [(Dv)^T m]_i = sum_j d_i v_j m_j ; [(Dm) v]_i = sum_d v_d d_d m_i
     adj = (dv * m.unsqueeze(1)).sum(2) + (dm * v.unsqueeze(2)).sum(1) + m * div

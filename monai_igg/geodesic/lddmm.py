@@ -27,12 +27,16 @@ scaled (the Sobolev-gradient trick); on top of it, by default:
   done is listed in ``RegistrationResult.retries``;
 - large grids (>= 2^20 voxels) are shot under activation checkpointing, so autograd keeps a few fields
   per block of time steps instead of every intermediate of every step;
-- ``method="flash"``: the unknown is band-limited already, so each trial geodesic is shot on its band
+- ``method="flash"`` (the default): the unknown is band-limited already, so each trial geodesic is shot on its band
   (:func:`~monai_igg.geodesic.flash.shoot_band`, the full-resolution model restricted to the band) and its
-  flow integrated on the smallest grid that holds the band twice over; only the warp runs at full resolution.
-  A level whose zero-padded band exceeds :data:`BAND_GRID_FRACTION` of its grid is shot by full-resolution
-  RK4 instead, where the band would cost more. The result (velocities, maps, DetJac) is shot and integrated at
-  full resolution from the final ``v0``.
+  flow integrated on the smallest grid that holds the band twice over; only the warp runs at full resolution. Its
+  band, when ``modes`` is None, holds the modes that ``K^(1/2)`` passes at >= 14 % of its gain (21 per axis at 64^3,
+  17-21 at any size under the kernel's size rule), where RK4's unknown keeps those at >= 1 %.
+  A level whose zero-padded band exceeds :data:`BAND_GRID_FRACTION` of its grid, or with fewer than
+  :data:`MIN_BAND_VOXELS` voxels (2D grids below about 180^2, 3D below 32^3), is registered exactly as with ``"rk4"``
+  instead, where the band would cost more. The result
+  (velocities, maps, DetJac) is shot from the final ``v0`` by the level's method; ``RegistrationResult.method``
+  says which.
 
 Adam (``optimizer="adam"``, the previous default, or whenever ``lr`` is given) stays available. A too
 large ``lr`` or a too small ``sigma`` can make it diverge: the optimisation stops at the first non-finite
@@ -55,13 +59,14 @@ from torch.utils.checkpoint import checkpoint as _checkpoint
 from ._checks import EnergyDriftWarning, NonFiniteError, check_finite, check_image, check_positive, compute_dtype
 from .differential import jacobian_determinant
 from .epdiff import BAND_SHOOTING_METHODS, FLASH_MODEL_DERIVATIVE, SHOOTING_METHODS, _max_norm, shoot
-from .flash import _band_padding, shoot_band, to_band
+from .flash import _band_padding, _from_band, _gather, band_energy, band_symbol, shoot_band, to_band
 from .flow import integrate
 from .interpolation import compose, warp
 from .metric import FluidMetric
 from .optimizers import Diverged, TrialRejected, minimize_adam, minimize_lbfgs
 from .registration_schedule import (
     COURANT_BY_METHOD,
+    FLASH_MODES_RTOL,
     MAX_STEPS,
     MIN_STEPS,
     STABLE_DISPLACEMENT_PER_STEP,
@@ -111,6 +116,8 @@ class RegistrationResult:
         converged: the last level stopped on ``tol`` / ``patience`` rather than on ``max_iter``.
         retries: one line per fold retry: what was changed.
         modes: Fourier modes per axis of the unknown on the finest grid.
+        method: how the result was shot: ``"flash"`` (on the band ``modes``) or the full-resolution method
+            (``method="flash"`` is shot at full resolution where its band does not pay).
     """
 
     v0: torch.Tensor
@@ -130,6 +137,7 @@ class RegistrationResult:
     converged: bool = False
     retries: list = field(default_factory=list)
     modes: tuple = ()
+    method: str = ""
 
 
 def _final_inverse_checkpointed(v0: torch.Tensor, metric: FluidMetric, num_steps: int, method: str, block: int):
@@ -187,10 +195,7 @@ def registration_energy(
     if method in BAND_SHOOTING_METHODS:
         if modes is None:
             raise ValueError(f"`modes` (the band of v0) is required for method={method!r}.")
-        size = tuple(v0.shape[2:])
-        cs = shoot_band(to_band(v0, modes), metric, size, num_steps=num_steps, derivative=FLASH_MODEL_DERIVATIVE)
-        u_inv = integrate(cs, spatial_size=size, forward=False, grid_size=flow_grid(modes, size), last_only=True)[1]
-        u_inv = u_inv[:, -1]
+        u_inv = _band_inverse(to_band(v0, modes), metric, tuple(v0.shape[2:]), num_steps)
     elif checkpoint:
         u_inv = _final_inverse_checkpointed(v0, metric, num_steps, method, int(checkpoint))
     else:
@@ -201,6 +206,23 @@ def registration_energy(
     image_error = (warped - target).square().flatten(1).sum(1)
     prior = metric.energy(v0)
     return prior + image_error / sigma**2, prior, image_error
+
+
+def _band_inverse(c0: torch.Tensor, metric: FluidMetric, size: tuple, num_steps: int) -> torch.Tensor:
+    """Displacement of ``phi_1^-1`` ``(B, D, *size)`` of the band geodesic from ``c0``: shot on the band, its flow on
+    :func:`flow_grid`, Fourier-interpolated to ``size``."""
+    modes = tuple(int(m) for m in c0.shape[2:])
+    cs = shoot_band(c0, metric, size, num_steps=num_steps, derivative=FLASH_MODEL_DERIVATIVE)
+    return integrate(cs, spatial_size=size, forward=False, grid_size=flow_grid(modes, size), last_only=True)[1][:, -1]
+
+
+def _band_energy(c0, source, target, metric, sigma, num_steps) -> torch.Tensor:
+    """:func:`registration_energy`'s ``total`` ``(B,)`` for ``method="flash"`` with ``v0`` given by its band ``c0``
+    (the prior by Parseval on the band: no full-resolution transform of ``v0``)."""
+    size = tuple(int(n) for n in source.shape[2:])
+    warped = warp(source, _band_inverse(c0, metric, size, num_steps))
+    image_error = (warped - target).square().flatten(1).sum(1)
+    return band_energy(c0, metric, size) + image_error / sigma**2
 
 
 def _register_padded(source, target, v0_init, levels, kwargs: dict) -> RegistrationResult:
@@ -240,14 +262,20 @@ def _band_of(band_modes: tuple, shape: tuple) -> tuple[int, ...]:
 
 
 #: a band step transforms 2D + 2D^2 fields on its zero-padded grid where a full-resolution step transforms 2D on
-#: the image grid, so the band pays only on a much smaller grid: measured, 2x faster at a padded / image ratio of
-#: 0.11 (257 x 221), 1.6x slower at 0.49 (128^2), 7.5x slower at 3.4 (64^3, every mode kept)
-BAND_GRID_FRACTION = 0.25
+#: the image grid, so the band pays only on a much smaller grid. Measured per registration (1 thread): at a padded /
+#: image ratio of 0.018 (257 x 221, 21 modes) 4.3x faster, 0.0625 (128^2) 1.2-1.5x, 0.125 (64^3, 21 modes) 2x; at
+#: 0.24 (64^3, 25 modes) no faster, and at 0.25 (64^2, 21 modes) 1.6x slower
+BAND_GRID_FRACTION = 0.125
+#: grids of fewer voxels are shot at full resolution: there a step costs the operations' overhead more than their
+#: FFTs, and a band step has about four times as many operations. Measured (1 thread): 64^2 with 13 modes, padded to a
+#: tenth of the grid, 0.82 s against 0.56 s; 128^2 with the 14 % band (19 modes) 1.3x faster but with a 5 % larger
+#: error of phi_1^-1 on the demo pairs; 32^3 with 11 modes 2.35 s against 3.25 s at the same residual
+MIN_BAND_VOXELS = 2**15
 
 
 def _shoots_on_band(method: str, modes: tuple, shape: tuple) -> bool:
     """Whether ``method="flash"`` shoots a level on its band (its padded grid is small enough) or at full resolution."""
-    if method not in BAND_SHOOTING_METHODS:
+    if method not in BAND_SHOOTING_METHODS or math.prod(shape) < MIN_BAND_VOXELS:
         return False
     return math.prod(_band_padding(modes)) <= BAND_GRID_FRACTION * math.prod(shape)
 
@@ -259,6 +287,22 @@ def _level_method(method: str, modes: tuple, shape: tuple) -> str:
     return method
 
 
+def _level_band(method: str, requested: tuple | None, metric: FluidMetric, shape: tuple) -> tuple[tuple, str]:
+    """The unknown's modes and the shooting method of one level.
+
+    ``"flash"`` without ``modes`` takes the band of :data:`~monai_igg.geodesic.registration_schedule.FLASH_MODES_RTOL`
+    where that band pays (:func:`_shoots_on_band`); elsewhere the level is shot by full-resolution RK4 with the
+    unknown of the 1 % rule, exactly as ``method="rk4"``. Other methods, and given ``modes``, keep their band.
+    """
+    if method in BAND_SHOOTING_METHODS and requested is None:
+        modes = level_modes(None, metric, shape, rtol=FLASH_MODES_RTOL)
+        if _shoots_on_band(method, _band_of(modes, shape), shape):
+            return modes, method
+        return level_modes(None, metric, shape), "rk4"
+    modes = level_modes(requested, metric, shape)
+    return modes, _level_method(method, _band_of(modes, shape), shape)
+
+
 def register(
     source: torch.Tensor,
     target: torch.Tensor,
@@ -266,7 +310,7 @@ def register(
     num_steps: int | None = None,
     sigma: float = 0.05,
     max_iter: int | None = None,
-    method: str = "rk4",
+    method: str = "flash",
     lr: float | None = None,
     v0_init: torch.Tensor | None = None,
     tol: float | None = None,
@@ -293,8 +337,12 @@ def register(
             clamped to ``[4, max_steps]``, evaluated for every trial ``v0``.
         sigma: noise level of the image term (intensity units); smaller trusts the images more.
         max_iter: optimiser iterations per level; None: 100 for L-BFGS, 150 for Adam.
-        method: shooting method, see :func:`shoot`; ``"flash"`` shoots the trial geodesics on the unknown's band
-            (see the module docstring), which makes an iteration's cost follow the band, not the grid.
+        method: shooting method, see :func:`shoot`. ``"flash"`` (the default) shoots the trial geodesics on the
+            unknown's band where the band's padded grid is at most :data:`BAND_GRID_FRACTION` of the image grid and
+            the grid has at least :data:`MIN_BAND_VOXELS` voxels, which makes an iteration's cost follow the band, not
+            the grid, and by full-resolution ``"rk4"`` elsewhere (see the module docstring). On the 3D demo and
+            B-spline pairs of ``benchmarks/registration.py`` the band gave the residual of ``"rk4"`` (within 1.2 %)
+            or a lower one in 2-6x less time; 2D grids below about 180^2 are shot by ``"rk4"``.
         lr: Adam learning rate on the whitened unknown ``w = L^(1/2) v0``; giving it selects Adam when
             ``optimizer`` is None. None: 0.05.
         v0_init: optional finite initial ``v0`` ``(B, D, *S)``.
@@ -313,7 +361,9 @@ def register(
             lower or within 5 % on every pair and 1.2-3.8x lower in residual on the largest deformations, in
             1.2-3.6x less time on 23 pairs (``docs/performance.md``).
         modes: Fourier modes per axis of the unknown on the finest grid (an int or one per axis, made odd;
-            >= the side: all); None: the modes ``K^(1/2)`` passes at >= 1 % of its gain.
+            >= the side: all); None: the modes ``K^(1/2)`` passes at >= 1 % of its gain, and for a level shot on
+            its band (``"flash"``) those at >= 14 % (:data:`~monai_igg.geodesic.registration_schedule.FLASH_MODES_RTOL`:
+            21 per axis at 64^3).
         courant: voxels per time step of the CFL rule (used when ``num_steps`` is None); None: the integrator's
             entry of :data:`~monai_igg.geodesic.registration_schedule.COURANT_BY_METHOD` (1 for ``"rk4"`` and
             ``"flash"``, 0.5 for ``"euler"`` and ``"lagrangian"``).
@@ -473,16 +523,28 @@ def register(
 
     def optimise(v_start: torch.Tensor, lvl_metric: FluidMetric, shape: tuple, src, tgt, cfl: float):
         """One level: returns (v0, trace, modes)."""
-        band = BandLimited(shape, level_modes(requested_modes, lvl_metric, shape))
-        flash_modes = _band_of(band.modes, shape)
         # "flash" where the band pays, full-resolution RK4 (the same model) where it does not
-        lvl_method = _level_method(method, flash_modes, shape)
+        band_modes, lvl_method = _level_band(method, requested_modes, lvl_metric, shape)
+        band = BandLimited(shape, band_modes)
+        flash_modes = _band_of(band.modes, shape)
         x = band.to_band(lvl_metric.apply(v_start, 0.5)).detach().clone().requires_grad_(True)
         # Trial points beyond what the integrator resolves are rejected before integrating them.
         cap = cfl * max_steps if num_steps is None else STABLE_DISPLACEMENT_PER_STEP[method] * num_steps
 
+        on_band = lvl_method in BAND_SHOOTING_METHODS
+        if on_band:
+            # v0 = K^(1/2) U y has the band coefficients of y's own series times K^(1/2)'s symbol: the trial v0 never
+            # goes to full resolution (5 full-size transforms and their backward per evaluation fewer)
+            half = band_symbol(lvl_metric, flash_modes, shape, -0.5, device=x.device, dtype=x.dtype) / band.gain
+            grid_dims = tuple(range(2, x.ndim))
+
         def energy(y: torch.Tensor) -> torch.Tensor:
-            v = lvl_metric.apply(band.to_field(y), -0.5)
+            if on_band:
+                c0 = _gather(torch.fft.fftn(y, dim=grid_dims, norm="forward"), flash_modes) * half
+                with torch.no_grad():
+                    v = _from_band(c0, shape)  # for its speed only
+            else:
+                v = lvl_metric.apply(band.to_field(y), -0.5)
             speed = _max_norm(v)
             state["v_max"] = speed
             if optimizer == "lbfgs" and not speed <= cap:
@@ -491,8 +553,11 @@ def register(
             state["num_steps"] = steps
             with warnings.catch_warnings():  # intermediate iterates may drift; only the result warns
                 warnings.simplefilter("ignore", EnergyDriftWarning)
-                total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps, lvl_method,
-                                                  block_for(steps), modes=flash_modes)
+                if on_band:
+                    total = _band_energy(c0, src, tgt, lvl_metric, sigma, steps)
+                else:
+                    total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps, lvl_method,
+                                                      block_for(steps), modes=flash_modes)
             return total.sum()
 
         try:
@@ -563,7 +628,7 @@ def register(
         with torch.no_grad():
             try:
                 modes = _band_of(modes_used, spatial)
-                final_method = _level_method(method, modes, spatial)
+                final_method = state["method"] = _level_method(method, modes, spatial)
                 band = {"modes": modes} if final_method in BAND_SHOOTING_METHODS else {}
                 vs = shoot(v0, lvl_metric, num_steps=steps, method=final_method, **band)
             except NonFiniteError as err:
@@ -620,4 +685,5 @@ def register(
             converged=converged,
             retries=retries,
             modes=modes_used,
+            method=state.get("method", _level_method(method, _band_of(modes_used, spatial), spatial)),
         )

@@ -31,6 +31,7 @@ __all__ = [
     "MAX_STEPS",
     "REFERENCE_SIZE",
     "STABLE_DISPLACEMENT_PER_STEP",
+    "FLASH_MODES_RTOL",
     "cfl_num_steps",
     "default_metric",
     "default_levels",
@@ -61,6 +62,13 @@ REFERENCE_SIZE = 64
 # steps of the line search when the step count is fixed): RK4 is stable up to |lambda dt| = 2.83 on the
 # imaginary axis; forward Euler is never stable there, only the metric's damping keeps it finite.
 STABLE_DISPLACEMENT_PER_STEP = {"rk4": 2.0, "lagrangian": 2.0, "euler": 0.5, "flash": 2.0}
+#: ``register(method="flash")`` without ``modes``: the modes of the unknown whose ``K^(1/2)`` gain is >= 14 % of the
+#: constant mode's (:func:`default_modes` at this ``rtol``). That is |k| <= 10 (21 modes) per axis on 64 voxels with
+#: alpha = 3, and 17-21 modes at any size under the alpha size rule of :func:`default_metric` (the kernel's length
+#: is a fixed fraction of the field of view), which keeps the band's padded grid small enough to pay. Chosen on the
+#: 64^3 demo and B-spline pairs of seeds 0-1 among 17, 21 and 25 modes: 21 gave the residual of full-resolution RK4
+#: with every mode, or a lower one, in about half its time (``docs/performance.md``).
+FLASH_MODES_RTOL = 0.14
 
 
 def _max_speed(v: torch.Tensor) -> float:
@@ -261,8 +269,9 @@ def check_modes(modes, shape: tuple) -> tuple | None:
     return tuple(int(m) for m in modes)
 
 
-def level_modes(requested: tuple | None, metric: FluidMetric, shape: tuple) -> tuple:
-    wanted = default_modes(metric, shape) if requested is None else requested
+def level_modes(requested: tuple | None, metric: FluidMetric, shape: tuple, rtol: float = 1e-2) -> tuple:
+    """``requested`` (or :func:`default_modes` at ``rtol``) made odd and at most the side, or the full side."""
+    wanted = default_modes(metric, shape, rtol) if requested is None else requested
     out = []
     for m, n in zip(wanted, shape):
         m = min(int(m), n)
