@@ -19,6 +19,7 @@ restricted to the block, and ``v`` is the inverse FFT (``norm="forward"``) of th
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import operator
@@ -137,6 +138,23 @@ def _blocks(per_axis: list[list[tuple[int, int, int]]], lead: int) -> list[tuple
     return out
 
 
+@functools.lru_cache(maxsize=256)
+def _scatter_blocks(modes: tuple[int, ...], size: tuple[int, ...], lead: int) -> tuple:
+    """``(source, destination)`` blocks of :func:`_scatter`, cached: every band step of a geodesic reuses them."""
+    half = modes[-1] // 2
+    # last axis: only k >= 0 (the real inverse FFT supplies the conjugate half)
+    per_axis = [_axis_pairs(m, n, True) for m, n in zip(modes[:-1], size[:-1])] + [[(half, 0, modes[-1] - half)]]
+    return tuple(_blocks(per_axis, lead))
+
+
+@functools.lru_cache(maxsize=256)
+def _gather_blocks(modes: tuple[int, ...], size: tuple[int, ...], lead: int) -> tuple:
+    """``(source, destination)`` blocks of :func:`_gather`, cached."""
+    per_axis = [_axis_pairs(m, n, False) for m, n in zip(modes, size)]
+    # the runs map band -> spectrum; gathering copies spectrum -> band
+    return tuple((spec, band) for band, spec in _blocks(per_axis, lead))
+
+
 class _BlockCopy(torch.autograd.Function):
     """``out = zeros(shape); out[dst_i] = x[src_i]`` for disjoint blocks; the backward is the same copy reversed."""
 
@@ -150,18 +168,14 @@ class _BlockCopy(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        return _BlockCopy.apply(grad, ctx.in_shape, [(dst, src) for src, dst in ctx.blocks]), None, None
+        return _BlockCopy.apply(grad, ctx.in_shape, tuple((dst, src) for src, dst in ctx.blocks)), None, None
 
 
 def _scatter(c: torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
     """Zero-pad a centred band ``(..., *M)`` into the ``rfftn`` half spectrum of grid ``size``."""
     dims = len(size)
-    modes = tuple(c.shape[-dims:])
-    half = modes[-1] // 2
-    # last axis: only k >= 0 (the real inverse FFT supplies the conjugate half)
-    per_axis = [_axis_pairs(m, n, True) for m, n in zip(modes[:-1], size[:-1])] + [[(half, 0, modes[-1] - half)]]
     shape = (*c.shape[:-dims], *size[:-1], size[-1] // 2 + 1)
-    return _BlockCopy.apply(c, shape, _blocks(per_axis, c.ndim - dims))
+    return _BlockCopy.apply(c, shape, _scatter_blocks(tuple(c.shape[-dims:]), tuple(size), c.ndim - dims))
 
 
 def _gather(xf: torch.Tensor, modes: tuple[int, ...]) -> torch.Tensor:
@@ -169,10 +183,7 @@ def _gather(xf: torch.Tensor, modes: tuple[int, ...]) -> torch.Tensor:
 
     The unpaired ``k = -M/2`` entry of every even axis is zero (see :func:`_without_unpaired`)."""
     dims = len(modes)
-    size = tuple(xf.shape[-dims:])
-    per_axis = [_axis_pairs(m, n, False) for m, n in zip(modes, size)]
-    # the runs map band -> spectrum; gathering copies spectrum -> band
-    blocks = [(spec, band) for band, spec in _blocks(per_axis, xf.ndim - dims)]
+    blocks = _gather_blocks(tuple(modes), tuple(xf.shape[-dims:]), xf.ndim - dims)
     return _BlockCopy.apply(xf, (*xf.shape[:-dims], *modes), blocks)
 
 

@@ -202,9 +202,13 @@ def registration_energy(
         # phi_1^-1 alone: the forward map would cost half of the flow and is not used
         vs = shoot(v0, metric, num_steps=num_steps, method=method)
         u_inv = integrate(vs, forward=False, last_only=True)[1][:, -1]
-    warped = warp(source, u_inv)
-    image_error = (warped - target).square().flatten(1).sum(1)
-    prior = metric.energy(v0)
+    return _energy_terms(metric.energy(v0), source, target, u_inv, sigma)
+
+
+def _energy_terms(prior, source, target, u_inv, sigma) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(total, prior, image_error)`` of :func:`registration_energy` from the prior and the displacement of
+    ``phi_1^-1``."""
+    image_error = (warp(source, u_inv) - target).square().flatten(1).sum(1)
     return prior + image_error / sigma**2, prior, image_error
 
 
@@ -220,9 +224,8 @@ def _band_energy(c0, source, target, metric, sigma, num_steps) -> torch.Tensor:
     """:func:`registration_energy`'s ``total`` ``(B,)`` for ``method="flash"`` with ``v0`` given by its band ``c0``
     (the prior by Parseval on the band: no full-resolution transform of ``v0``)."""
     size = tuple(int(n) for n in source.shape[2:])
-    warped = warp(source, _band_inverse(c0, metric, size, num_steps))
-    image_error = (warped - target).square().flatten(1).sum(1)
-    return band_energy(c0, metric, size) + image_error / sigma**2
+    u_inv = _band_inverse(c0, metric, size, num_steps)
+    return _energy_terms(band_energy(c0, metric, size), source, target, u_inv, sigma)[0]
 
 
 def _register_padded(source, target, v0_init, levels, kwargs: dict) -> RegistrationResult:
@@ -274,7 +277,8 @@ MIN_BAND_VOXELS = 2**15
 
 
 def _shoots_on_band(method: str, modes: tuple, shape: tuple) -> bool:
-    """Whether ``method="flash"`` shoots a level on its band (its padded grid is small enough) or at full resolution."""
+    """Whether ``method="flash"`` shoots a level on its band (a grid of at least :data:`MIN_BAND_VOXELS` voxels and a
+    padded band of at most :data:`BAND_GRID_FRACTION` of it) or at full resolution."""
     if method not in BAND_SHOOTING_METHODS or math.prod(shape) < MIN_BAND_VOXELS:
         return False
     return math.prod(_band_padding(modes)) <= BAND_GRID_FRACTION * math.prod(shape)
@@ -533,8 +537,9 @@ def register(
 
         on_band = lvl_method in BAND_SHOOTING_METHODS
         if on_band:
-            # v0 = K^(1/2) U y has the band coefficients of y's own series times K^(1/2)'s symbol: the trial v0 never
-            # goes to full resolution (5 full-size transforms and their backward per evaluation fewer)
+            # v0 = K^(1/2) U y has the band coefficients of y's own series times K^(1/2)'s symbol: the trial v0 is
+            # differentiated on the band only (5 full-size transforms and their backward per evaluation fewer; one
+            # inverse transform without autograd remains, for its speed)
             half = band_symbol(lvl_metric, flash_modes, shape, -0.5, device=x.device, dtype=x.dtype) / band.gain
             grid_dims = tuple(range(2, x.ndim))
 
@@ -628,7 +633,7 @@ def register(
         with torch.no_grad():
             try:
                 modes = _band_of(modes_used, spatial)
-                final_method = state["method"] = _level_method(method, modes, spatial)
+                final_method = _level_method(method, modes, spatial)
                 band = {"modes": modes} if final_method in BAND_SHOOTING_METHODS else {}
                 vs = shoot(v0, lvl_metric, num_steps=steps, method=final_method, **band)
             except NonFiniteError as err:
@@ -685,5 +690,5 @@ def register(
             converged=converged,
             retries=retries,
             modes=modes_used,
-            method=state.get("method", _level_method(method, _band_of(modes_used, spatial), spatial)),
+            method=_level_method(method, _band_of(modes_used, spatial), spatial),
         )
