@@ -775,3 +775,22 @@ def test_3d_bundle_trains_stage1_on_the_band_with_a_coarse_flow(tmp_path, shared
     trainer.add_event_handler(Events.ITERATION_COMPLETED, lambda e: losses.append(float(e.state.output[0]["loss"])))
     trainer.run()
     assert trainer.state.epoch == trainer.state.max_epochs and losses and all(math.isfinite(x) for x in losses)
+
+
+@pytest.mark.parametrize("image_size, method, flow_downsample", [(64, "rk4", 1), (96, "flash", 1), (128, "flash", 2)])
+def test_3d_bundle_picks_the_large_grid_stage1_settings_from_the_image_size(image_size, method, flow_downsample):
+    """train.json derives shooting_method and flow_downsample from image_size: full-resolution RK4 below 96^3, the
+    band from 96^3 and the coarse flow from 128^3 (where a stage-1 step otherwise needs more than 4 GB); the loss's
+    target, the inferer and the trainer (its validation) all get them, and a key given explicitly still wins."""
+    parser = ConfigParser()
+    parser.read_config([str(BUNDLES_DIR / "igg_brain_mri_3d" / "configs" / "train.json")])
+    parser["image_size"] = image_size
+    keys = ("shooting_method", "flow_downsample")
+    got = {key: parser.get_parsed_content(f"autoencoder_training#{key}") for key in keys}
+    assert got == {"shooting_method": method, "flow_downsample": flow_downsample}
+    assert parser.get_parsed_content("train#loss_function#geodesic_method") == method
+    inferer = parser.get_parsed_content("train#inferer")
+    assert (inferer.shooting_method, inferer.flow_downsample) == (method, flow_downsample)
+    assert parser.get_parsed_content("train#trainer#shooting_method") == method  # the trainer and its validation
+    parser["autoencoder_training#shooting_method"] = "rk4"
+    assert parser.get_parsed_content("autoencoder_training#shooting_method") == "rk4"
