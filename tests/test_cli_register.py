@@ -105,8 +105,9 @@ def test_register_new_options_and_summary(tmp_path):
         assert summary["image_error_after"] < 0.5 * summary["image_error_before"]
         v0 = nib.load(out / "v0.nii.gz").get_fdata()
         speed = float(np.sqrt((v0**2).sum(-1)).max())
-        courant = 0.25 if run == "options" else 1.0  # the default of --method rk4
-        assert summary["num_steps"] == max(4, int(np.ceil(speed / courant - 1e-6)))  # the CFL rule
+        # the default --method flash shoots a 24^2 grid by rk4, at rk4's Courant number
+        courant = 0.25 if run == "options" else 1.5
+        assert summary["num_steps"] == max(3, int(np.ceil(speed / courant - 1e-6)))  # the CFL rule
     assert summary["optimizer"] == "adam" and summary["modes"] == [9, 9] and summary["levels"] == 1
 
 

@@ -44,8 +44,8 @@ def _residual(res, src, tgt) -> float:
 def test_cfl_rule_steps_grow_with_speed():
     v = METRIC.random_velocity(1, (16, 16), 1.0, generator=torch.Generator().manual_seed(0))
     steps = [cfl_num_steps(a * v, courant=0.5) for a in (1.0, 4.0, 16.0)]
-    assert steps == [4, 8, 32]  # ceil(max|v| / 0.5), at least 4
-    assert [cfl_num_steps(a * v) for a in (1.0, 4.0, 16.0)] == [4, 4, 16]  # the default: RK4's 1 voxel per step
+    assert steps == [3, 8, 32]  # ceil(max|v| / 0.5) for max|v| = 1, 4, 16 voxels, at least 3
+    assert [cfl_num_steps(a * v) for a in (1.0, 4.0, 16.0)] == [3, 3, 11]  # the default: RK4's 1.5 voxels per step
     assert cfl_num_steps(100 * v) == 64 and cfl_num_steps(3.0, courant=0.25) == 12
     with pytest.raises(ValueError, match="courant"):
         cfl_num_steps(v, courant=0.0)
@@ -244,13 +244,13 @@ def test_folding_retry_reports_what_changed(monkeypatch):
     base = run(1, metric=METRIC, fold_retries=0)
     assert float(base.detjac.min()) <= 0 and base.retries == []  # returned as it is
     res = run(1, metric=METRIC, fold_retries=2)
-    assert len(res.retries) == 1 and res.retries[0].endswith("<= 0: registered again with courant 1 -> 0.5")
+    assert len(res.retries) == 1 and res.retries[0].endswith("<= 0: registered again with courant 1.5 -> 0.75")
     assert float(res.detjac.min()) > 0 and len(res.iterations) == 2
-    assert res.num_steps == cfl_num_steps(res.v0, courant=0.5) > cfl_num_steps(res.v0)  # half the step: more steps
+    assert res.num_steps == cfl_num_steps(res.v0, courant=0.75) > cfl_num_steps(res.v0)  # half the step: more steps
     # at most fold_retries, each halving again; with the metric left to the rule, the kernel widens too
     auto = run(5, metric=None, fold_retries=2)
     assert len(auto.retries) == 2 and float(auto.detjac.min()) <= 0
-    assert "courant 1 -> 0.5, alpha 3 -> 12" in auto.retries[0] and "courant 0.5 -> 0.25" in auto.retries[1]
+    assert "courant 1.5 -> 0.75, alpha 3 -> 12" in auto.retries[0] and "courant 0.75 -> 0.375" in auto.retries[1]
     assert auto.metric.alpha == 48.0
 
 
@@ -408,6 +408,23 @@ def test_default_shoots_on_the_band_where_it_pays_and_is_rk4_elsewhere():
     # the band's v0 is the smooth part of rk4's: the same map within a few percent of its displacement
     diff = float((auto.phi_inv[:, -1] - rk4.phi_inv[:, -1]).norm() / rk4.phi_inv[:, -1].norm())
     assert diff < 0.1, diff
+
+
+def test_courant_number_follows_the_path_each_level_is_shot_by(monkeypatch):
+    """``courant=None`` takes the Courant number of the integrator that shoots the level: the default "flash" shoots
+    a 32^3 level on the band (its number) and a 24^2 level by "rk4" (rk4's number, so exactly ``method="rk4"``).
+    The numbers are patched apart so that the floor of MIN_STEPS cannot hide a wrong choice."""
+    import monai_igg.geodesic.lddmm as lddmm
+
+    monkeypatch.setattr(lddmm, "COURANT_BY_METHOD", {**COURANT_BY_METHOD, "rk4": 0.25, "flash": 1.0})
+    for shape, speed, method in (((24, 24), 2.0, "rk4"), ((32, 32, 32), 2.0, "flash")):
+        src, tgt, _ = _pair(shape, speed, seed=1)
+        auto = register(src, tgt, sigma=0.02, max_iter=3)
+        assert auto.method == method
+        assert auto.num_steps == cfl_num_steps(auto.v0, courant={"rk4": 0.25, "flash": 1.0}[method])
+    assert cfl_num_steps(auto.v0, courant=1.0) != cfl_num_steps(auto.v0, courant=0.25)
+    explicit = register(src, tgt, sigma=0.02, max_iter=3, courant=0.5)  # an explicit number holds for every path
+    assert explicit.num_steps == cfl_num_steps(explicit.v0, courant=0.5)
 
 
 def test_fft_size():

@@ -236,11 +236,11 @@ def test_geodesic_frames_take_enough_steps_for_a_large_velocity():
     src = torch.rand(1, 1, 32, 32, generator=g)
     v0 = METRIC.random_velocity(1, (32, 32), max_displacement=6.0, generator=g)
     # two steps of 3 voxels each are beyond the integrator; the frames use 2 r steps, r from the CFL rule of RK4
-    # (1 voxel per step: 6 steps)
+    # (1.5 voxels per step: 4 steps)
     frames = geodesic_frames(src, v0, METRIC, num_steps=2)
-    _, phi_inv = integrate(shoot(v0, METRIC, num_steps=6))
-    torch.testing.assert_close(frames[:, 1], warp(src, phi_inv[:, 3]))
-    torch.testing.assert_close(frames[:, 2], warp(src, phi_inv[:, 6]))
+    _, phi_inv = integrate(shoot(v0, METRIC, num_steps=4))
+    torch.testing.assert_close(frames[:, 1], warp(src, phi_inv[:, 2]))
+    torch.testing.assert_close(frames[:, 2], warp(src, phi_inv[:, 4]))
     # Euler keeps half a voxel per step: 12
     frames = geodesic_frames(src, v0, METRIC, num_steps=2, method="euler")
     _, phi_inv = integrate(shoot(v0, METRIC, num_steps=12, method="euler"))

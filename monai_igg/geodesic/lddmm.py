@@ -18,7 +18,7 @@ scaled (the Sobolev-gradient trick); on top of it, by default:
   range (see :mod:`~monai_igg.geodesic.optimizers`), stopped when an iteration gains less than ``tol``; from
   ``v0 = 0`` its first trial is the ``v0`` of largest speed :data:`FIRST_TRIAL_VOXELS` (1 voxel) along ``-grad``;
 - a CFL rule for the time grid: ``T = ceil(max|v0| / courant)`` steps, so that no step moves a particle
-  more than ``courant`` voxels (1 for RK4 and FLASH, 0.5 for Euler and the semi-Lagrangian scheme:
+  more than ``courant`` voxels (1.5 for RK4, 2 for FLASH, 0.5 for Euler and the semi-Lagrangian scheme:
   :data:`~monai_igg.geodesic.registration_schedule.COURANT_BY_METHOD`); re-evaluated at every energy evaluation;
 - a kernel width that follows the image size (when ``metric`` is None,
   :func:`~monai_igg.geodesic.registration_schedule.default_metric`);
@@ -338,7 +338,7 @@ def register(
             ``alpha = 3 max(1, max(S) / 64)^2``, ``gamma = 1``, ``power = 3``
             (:func:`~monai_igg.geodesic.registration_schedule.default_metric`).
         num_steps: time steps T of the geodesic; None: the CFL rule ``T = ceil(max|v0| / courant)``
-            clamped to ``[4, max_steps]``, evaluated for every trial ``v0``.
+            clamped to ``[3, max_steps]``, evaluated for every trial ``v0``.
         sigma: noise level of the image term (intensity units); smaller trusts the images more.
         max_iter: optimiser iterations per level; None: 100 for L-BFGS, 150 for Adam.
         method: shooting method, see :func:`shoot`. ``"flash"`` (the default) shoots the trial geodesics on the
@@ -369,7 +369,7 @@ def register(
             its band (``"flash"``) those at >= 14 % (:data:`~monai_igg.geodesic.registration_schedule.FLASH_MODES_RTOL`:
             21 per axis at 64^3).
         courant: voxels per time step of the CFL rule (used when ``num_steps`` is None); None: the integrator's
-            entry of :data:`~monai_igg.geodesic.registration_schedule.COURANT_BY_METHOD` (1 for ``"rk4"`` and
+            entry of :data:`~monai_igg.geodesic.registration_schedule.COURANT_BY_METHOD` (1.5 for ``"rk4"``, 2 for
             ``"flash"``, 0.5 for ``"euler"`` and ``"lagrangian"``).
         max_steps: most time steps of the CFL rule.
         fold_retries: how often a folded result is registered again with half the Courant number (when
@@ -432,8 +432,8 @@ def register(
         raise ValueError(f"`method` must be one of {SHOOTING_METHODS + BAND_SHOOTING_METHODS}, got {method!r}.")
     if num_steps is not None and (isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1):
         raise ValueError(f"`num_steps` must be None or an integer >= 1, got {num_steps!r}.")
-    courant = COURANT_BY_METHOD[method] if courant is None else courant
-    check_positive(courant, "courant")
+    if courant is not None:
+        check_positive(courant, "courant")
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < MIN_STEPS:
         raise ValueError(f"`max_steps` must be an integer >= {MIN_STEPS}, got {max_steps!r}.")
     if isinstance(fold_retries, bool) or not isinstance(fold_retries, int) or fold_retries < 0:
@@ -522,13 +522,19 @@ def register(
     def steps_for(v: torch.Tensor, cfl: float) -> int:
         return num_steps if num_steps is not None else cfl_num_steps(v, cfl, MIN_STEPS, max_steps)
 
+    def level_courant(lvl_method: str, factor: float) -> float:
+        """The Courant number of a level shot by ``lvl_method`` (a "flash" level below the band's floor is "rk4"),
+        times ``factor`` (halved by every fold retry)."""
+        return (COURANT_BY_METHOD[lvl_method] if courant is None else float(courant)) * factor
+
     def block_for(steps: int) -> int:
         return block if block > 0 else (math.ceil(math.sqrt(steps)) if block < 0 else 0)
 
-    def optimise(v_start: torch.Tensor, lvl_metric: FluidMetric, shape: tuple, src, tgt, cfl: float):
+    def optimise(v_start: torch.Tensor, lvl_metric: FluidMetric, shape: tuple, src, tgt, factor: float):
         """One level: returns (v0, trace, modes)."""
         # "flash" where the band pays, full-resolution RK4 (the same model) where it does not
         band_modes, lvl_method = _level_band(method, requested_modes, lvl_metric, shape)
+        cfl = level_courant(lvl_method, factor)
         band = BandLimited(shape, band_modes)
         flash_modes = _band_of(band.modes, shape)
         x = band.to_band(lvl_metric.apply(v_start, 0.5)).detach().clone().requires_grad_(True)
@@ -603,7 +609,7 @@ def register(
         return bool(trace.converged)
 
     shapes = level_shapes(spatial, levels)
-    cfl = float(courant)
+    factor = 1.0
     converged = False
     modes_used: tuple = spatial
     if vshape[0] > 0:
@@ -615,7 +621,7 @@ def register(
             else:
                 src, tgt = (F.interpolate(x, size=shape, mode="area") for x in (source, target))
             lvl_metric = level_metric(fine_metric, spatial, shape)
-            v, trace, modes_used = optimise(v, lvl_metric, shape, src, tgt, cfl)
+            v, trace, modes_used = optimise(v, lvl_metric, shape, src, tgt, factor)
             converged = record(trace)
             if shape != spatial:
                 # the coarse level's end point, for the history: an intermediate like the trial points, so only
@@ -623,48 +629,53 @@ def register(
                 with torch.no_grad(), warnings.catch_warnings():
                     warnings.simplefilter("ignore", EnergyDriftWarning)
                     lvl_modes = _band_of(modes_used, shape)
-                    total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps_for(v, cfl),
-                                                      _level_method(method, lvl_modes, shape), modes=lvl_modes)
+                    lvl_method = _level_method(method, lvl_modes, shape)
+                    steps = steps_for(v, level_courant(lvl_method, factor))
+                    total, _, _ = registration_energy(v, src, tgt, lvl_metric, sigma, steps, lvl_method,
+                                                      modes=lvl_modes)
                 history.append(float(total.sum()))
         v0 = v
 
-    def finish(v0: torch.Tensor, lvl_metric: FluidMetric, cfl: float):
-        steps = steps_for(v0, cfl)
+    def final_method() -> str:
+        return _level_method(method, _band_of(modes_used, spatial), spatial)
+
+    def finish(v0: torch.Tensor, lvl_metric: FluidMetric, factor: float):
+        steps = steps_for(v0, level_courant(final_method(), factor))
         with torch.no_grad():
             try:
                 modes = _band_of(modes_used, spatial)
-                final_method = _level_method(method, modes, spatial)
-                band = {"modes": modes} if final_method in BAND_SHOOTING_METHODS else {}
-                vs = shoot(v0, lvl_metric, num_steps=steps, method=final_method, **band)
+                band = {"modes": modes} if final_method() in BAND_SHOOTING_METHODS else {}
+                vs = shoot(v0, lvl_metric, num_steps=steps, method=final_method(), **band)
             except NonFiniteError as err:
                 state["v_max"] = _max_norm(v0)
                 raise diverged(Diverged(len(history), "geodesic"), str(steps)) from err
             phi, phi_inv = integrate(vs)
             return vs, phi, phi_inv, jacobian_determinant(phi[:, -1]), steps
 
-    vs, phi, phi_inv, detjac, steps = finish(v0, fine_metric, cfl)
+    vs, phi, phi_inv, detjac, steps = finish(v0, fine_metric, factor)
     for _ in range(fold_retries if vshape[0] > 0 else 0):
         if not (float(detjac.min()) <= 0 and (num_steps is None or auto_metric)):
             break
         what = []
         if num_steps is None:
-            cfl /= 2.0
-            what.append(f"courant {2 * cfl:g} -> {cfl:g}")
+            factor /= 2.0
+            old_cfl, new_cfl = (level_courant(final_method(), f) for f in (2 * factor, factor))
+            what.append(f"courant {old_cfl:g} -> {new_cfl:g}")
         if auto_metric:
             old = fine_metric.alpha
             fine_metric = FluidMetric(alpha=4.0 * old, gamma=fine_metric.gamma, power=fine_metric.power)
             what.append(f"alpha {old:g} -> {fine_metric.alpha:g}")
         retries.append(f"min DetJac {float(detjac.min()):.3g} <= 0: registered again with " + ", ".join(what))
         try:
-            v0, trace, modes_used = optimise(v0, fine_metric, spatial, source, target, cfl)
+            v0, trace, modes_used = optimise(v0, fine_metric, spatial, source, target, factor)
         except NonFiniteError as err:
             if err.parameter != "v0_init":
                 raise
             # the folded v0 need not shoot under the wider kernel (its momentum L v0 is rougher): start afresh
             retries[-1] += ", from v0 = 0 (the folded v0 did not shoot with them)"
-            v0, trace, modes_used = optimise(torch.zeros_like(v0), fine_metric, spatial, source, target, cfl)
+            v0, trace, modes_used = optimise(torch.zeros_like(v0), fine_metric, spatial, source, target, factor)
         converged = record(trace)
-        vs, phi, phi_inv, detjac, steps = finish(v0, fine_metric, cfl)
+        vs, phi, phi_inv, detjac, steps = finish(v0, fine_metric, factor)
 
     with torch.no_grad():
         warped = warp(source, phi_inv[:, -1])
@@ -690,5 +701,5 @@ def register(
             converged=converged,
             retries=retries,
             modes=modes_used,
-            method=_level_method(method, _band_of(modes_used, spatial), spatial),
+            method=final_method(),
         )

@@ -46,15 +46,20 @@ __all__ = [
 ]
 
 # Voxels a particle may move per time step under the default rule (accurate, far from the limit), per integrator.
-# RK4, on the grid or on the band ("flash"), is stable up to |lambda dt| = 2.83 on the imaginary axis, about 2.8
-# voxels per step: 1 voxel keeps a margin of almost 3. On the demo and B-spline pairs of the registration
-# benchmark, developed on and held out, 1 gave the residual of 0.5 or a lower one and its error of phi_1^-1 within
-# 3 %, in 1.1-2x less time (fewer steps per evaluation). Euler and the semi-Lagrangian scheme, not measured so,
-# keep 0.5 (docs/geodesic_contract.md).
-COURANT_BY_METHOD = {"rk4": 1.0, "flash": 1.0, "euler": 0.5, "lagrangian": 0.5}
+# RK4 is stable up to |lambda dt| = 2.83 on the imaginary axis. With the central differences of the full-resolution
+# integrator |lambda| <= max|v| (the symbol sin k), so "rk4" at 1.5 voxels per step keeps a margin of almost 2. On the
+# band ("flash") the highest kept frequency bounds the symbol: sin(2 pi 10 / 64) = 0.83 for the 21 modes at 64^3, less
+# on larger grids, so 2 voxels per step keep |lambda dt| <= 1.7 there. Against 1 voxel per step for both and a floor of
+# 4 steps (the release before), on the demo and B-spline pairs of the registration benchmark (seeds 0 and 1 developed
+# on; seed 2, the MNI 104^3 grid and 10-voxel pairs held out) these rules and a floor of MIN_STEPS = 3 gave the
+# error of phi_1^-1 within 2.2 % (2.6 % on a 10-voxel 64^2 pair that folded at its first try under both rules; within
+# 0.2 % on every 3D pair), the same or a lower residual and no fold that the release before did not have, in 1.0-1.9x
+# less time where T changed (docs/geodesic_contract.md). Euler and the semi-Lagrangian scheme, not measured so,
+# keep 0.5.
+COURANT_BY_METHOD = {"rk4": 1.5, "flash": 2.0, "euler": 0.5, "lagrangian": 0.5}
 #: the default of :func:`cfl_num_steps`: RK4's entry of :data:`COURANT_BY_METHOD`
 COURANT = COURANT_BY_METHOD["rk4"]
-MIN_STEPS = 4
+MIN_STEPS = 3
 MAX_STEPS = 64
 # The grid on which the paper's alpha = 3 voxels^2 was chosen (the 64^2 demo).
 REFERENCE_SIZE = 64
