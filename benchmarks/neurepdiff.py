@@ -14,7 +14,9 @@
    against decode + numerical shooting of the same ``v0`` (full-resolution RK4 and Euler, FLASH on the band,
    same T) at 128^2 batch 32, 64^3 and 128^3 batch 1, in the same process on the same device, and prints the
    ratios; for the default decoder and two lighter ones (channels 8, 16, 32; and also without the extra stride-1
-   blocks, ``blocks_per_level=0``). ``--channels`` / ``--blocks-per-level`` train such a decoder in step 2.
+   blocks, ``blocks_per_level=0``). ``--channels`` / ``--blocks-per-level`` train such a decoder in step 2. For each
+   decoder it also counts the multiply-accumulates of its convolutions over the T + 1 decodes and times them alone:
+   their sum is a floor of the latent path's time, and RK4's time over it the most the latent path can gain.
 5. With the shipped autoencoders of the 2D and 3D brain bundles (``--accuracy-bundles``), on their quick
    cohorts' held-out pairs: the per-step error of the latent path and of FLASH against full-resolution RK4.
 
@@ -119,6 +121,35 @@ def timeit(fn, device, repeats: int) -> float:
     return best
 
 
+def decoder_floor(ae: NeurEPDiffAutoencoder, z: torch.Tensor, device, repeats: int) -> dict:
+    """What the decoder's convolutions alone cost on the latents ``z`` ``(N, C, *s)`` (every time point of a path).
+
+    Counts their multiply-accumulates (a convolution: output elements x input channels per group x kernel size; a
+    transposed one: input elements x output channels per group x kernel size) and times each one alone on its own
+    input (its circular padding included). The sum is what decoding costs before any activation, band transform or
+    propagator step: a floor of the latent path's time for this decoder, and ``rk4 / floor`` the most that the latent
+    path can gain over shooting with it."""
+    layers: list = []
+
+    def hook(module, inputs, output):
+        x = inputs[0]
+        per_group = module.out_channels if module.transposed else module.in_channels
+        elements = x.numel() if module.transposed else output.numel()
+        layers.append((elements * per_group // module.groups * math.prod(module.kernel_size), module, x))
+
+    handles = [m.register_forward_hook(hook) for m in ae.decoder.modules()
+               if isinstance(m, torch.nn.modules.conv._ConvNd)]
+    try:
+        with torch.no_grad():
+            ae.decoder.features(z)
+    finally:
+        for h in handles:
+            h.remove()
+    macs = sum(n for n, _, _ in layers)
+    floor = sum(timeit(lambda module=module, x=x: module(x), device, repeats) for _, module, x in layers)
+    return {"decoder_gmac": macs / 1e9, "conv_gmac_per_s": macs / floor / 1e9, "decode_floor_s": floor}
+
+
 def speed_table(cfg: dict, device, repeats: int, with_3d: bool, with_128: bool = True) -> list:
     """The latent geodesic from ``z0`` (what sampling does: stage 2 gives ``z0``) against shooting the decoded
     ``v0``: ``propagate + decode`` on the decoder's band (:meth:`NeurEPDiffAutoencoder.decode` ``(band=True)``) and at
@@ -158,6 +189,10 @@ def speed_table(cfg: dict, device, repeats: int, with_3d: bool, with_128: bool =
             row[f"{name}_s"] = timeit(fn, device, repeats)
         for name in ("rk4", "euler", "flash", "latent_full"):
             row[f"{name}_over_latent_band"] = row[f"{name}_s"] / row["latent_band_s"]
+        with torch.no_grad():
+            z = ae.propagate(z0).flatten(0, 1)
+        row.update(decoder_floor(ae, z, device, repeats))
+        row["rk4_over_floor"] = row["rk4_s"] / row["decode_floor_s"]
         rows.append(row)
     return rows
 
@@ -331,7 +366,10 @@ def main(argv=None) -> dict:
                   f"latent full {r['latent_full_s'] * 1e3:8.1f} ms ({r['latent_full_over_latent_band']:5.1f}x) | "
                   f"rk4 {r['rk4_s'] * 1e3:8.1f} ms ({r['rk4_over_latent_band']:5.1f}x) | "
                   f"euler {r['euler_s'] * 1e3:8.1f} ms ({r['euler_over_latent_band']:5.1f}x) | "
-                  f"flash {r['flash_s'] * 1e3:8.1f} ms ({r['flash_over_latent_band']:5.1f}x)")
+                  f"flash {r['flash_s'] * 1e3:8.1f} ms ({r['flash_over_latent_band']:5.1f}x)\n"
+                  f"  {'':>24s} decoder convolutions alone: {r['decoder_gmac']:.2f} GMAC in "
+                  f"{r['decode_floor_s'] * 1e3:.1f} ms ({r['conv_gmac_per_s']:.1f} GMAC/s): with this decoder the "
+                  f"latent path is at most {r['rk4_over_floor']:.1f}x faster than rk4")
         report["speed"][name] = rows
     if args.accuracy_bundles:
         report["accuracy"] = []
