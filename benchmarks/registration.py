@@ -6,7 +6,7 @@ Pairs:
   the MNI 2 mm grid (104^3, behind ``--mni3d``), each with geodesics of 3 and 6 voxels;
 - ``bspline``: the 1 mm MNI slice resized to 257 x 221 and deformed by a SimpleITK cubic B-spline
   transform with random control-point displacements (a user's real pair; its displacement field is the
-  ground truth of ``phi_1^-1``).
+  ground truth of ``phi_1^-1``); ``bspline3d``: the MNI volume at 64^3 deformed the same way (4^3 control points).
 
 Four registrations of each pair, in this process, one thread each (``torch.set_num_threads(1)``,
 ``ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS=1``): ``register`` with its defaults (``method="flash"``: trial geodesics on
@@ -48,30 +48,37 @@ CASES = {
     "3d64": (3, 64),
     "mni3d": (3, 104),  # the shipped 2 mm grid, 104^3
     "bspline": (2, (257, 221)),
+    "bspline3d": (3, (64, 64, 64)),
 }
 
 
-def bspline_pair(shape=(257, 221), mesh=8, displacement=3.0, seed=0):
-    """The MNI slice at ``shape`` and a random cubic B-spline deformation of it.
+def bspline_pair(shape=(257, 221), mesh=None, displacement=3.0, seed=0):
+    """The MNI template at ``shape`` (a slice for 2 axes, the volume for 3) and a random cubic B-spline deformation.
+
+    Args:
+        mesh: control-point mesh per axis; None: 8 in 2D, 4 in 3D.
 
     Returns:
-        ``(source, target, phi_inv)``: images ``(1, 1, *S)`` in [0, 1] and the displacement ``(1, 2, *S)``
+        ``(source, target, phi_inv)``: images ``(1, 1, *S)`` in [0, 1] and the displacement ``(1, D, *S)``
         (voxels, array axis order) with ``target = source o (id + phi_inv)``.
     """
     import SimpleITK as sitk
 
     from monai_igg.data.template import load_template
 
-    img = load_template(2, size=shape, keys=("image",))["image"].as_tensor()[0].numpy().astype(np.float64)
-    moving = sitk.GetImageFromArray(img.T.copy())  # SimpleITK indexes (x, y): the array axes reversed
-    transform = sitk.BSplineTransformInitializer(moving, [mesh, mesh], 3)
+    dims = len(shape)
+    mesh = (8 if dims == 2 else 4) if mesh is None else mesh
+    img = load_template(dims, size=shape, keys=("image",))["image"].as_tensor()[0].numpy().astype(np.float64)
+    moving = sitk.GetImageFromArray(img.T.copy())  # SimpleITK indexes (x, y, z): the array axes reversed
+    transform = sitk.BSplineTransformInitializer(moving, [mesh] * dims, 3)
     rng = np.random.default_rng(seed)
     transform.SetParameters(rng.normal(0.0, displacement / 2.0, len(transform.GetParameters())).tolist())
     warped = sitk.GetArrayFromImage(sitk.Resample(moving, moving, transform, sitk.sitkLinear, 0.0)).T
     field = sitk.TransformToDisplacementField(transform, sitk.sitkVectorFloat64, moving.GetSize())
-    disp = sitk.GetArrayFromImage(field).transpose(1, 0, 2)  # (x, y, component x/y) = array axes
+    # (..., component) with the spatial axes reversed -> array axes, components already (x, y, z) = array axes
+    disp = sitk.GetArrayFromImage(field).transpose(*reversed(range(dims)), dims)
     to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a)).float()  # noqa: E731
-    return to_t(img)[None, None], to_t(warped)[None, None], to_t(disp).permute(2, 0, 1)[None]
+    return to_t(img)[None, None], to_t(warped)[None, None], to_t(disp).permute(dims, *range(dims))[None]
 
 
 def demo(dims, size, displacement):
@@ -106,6 +113,15 @@ def run_monai(src, tgt, phi_inv_true, old: bool, method: str | None = None):
         "info": f"{res.method} T={res.num_steps} it={res.iterations} modes={list(res.modes)} alpha={res.metric.alpha:g}"
         + (f" retries={len(res.retries)}" if res.retries else ""),
     }
+
+
+def warm_up(src, tgt):
+    """One iteration of each path first: a checkout's first launch of the fused kernels compiles them (numba), which
+    took 10-15 s that would otherwise be counted in the first row."""
+    from monai_igg.geodesic import register
+
+    for method in ("flash", "rk4"):
+        register(src, tgt, sigma=SIGMA, max_iter=1, method=method)
 
 
 def run_ants(src, tgt):
@@ -196,14 +212,16 @@ def main(argv=None):
           f"{'folded':>10} {'phi^-1 err vox (rel)':>20}")
     for case in cases:
         dims, size = CASES[case]
-        displacements = [None] if case == "bspline" else [float(d) for d in args.displacements.split(",")]
+        bspline = case.startswith("bspline")
+        displacements = [None] if bspline else [float(d) for d in args.displacements.split(",")]
         for disp in displacements:
-            if case == "bspline":
+            if bspline:
                 src, tgt, phi_inv = bspline_pair(size)
-                label = f"bspline {size[0]}x{size[1]}"
+                label = f"bspline {'x'.join(map(str, size))}"
             else:
                 src, tgt, phi_inv = demo(dims, size, disp)
                 label = f"{case} d={disp:g}"
+            warm_up(src, tgt)
             new = run_monai(src, tgt, phi_inv, old=False)
             old = None if args.no_baseline else run_monai(src, tgt, phi_inv, old=True)
             _row(label, "new", new, old)
