@@ -19,8 +19,8 @@ with DetJac <= 0; also under its older name ``folding_fraction``), ``folded_voxe
 Defaults follow the image: the kernel width ``alpha = 3 max(1, N / 64)^2`` for an ``N``-voxel side, the
 image's grid (``--levels`` adds a coarse-to-fine pyramid), only the Fourier modes of the unknown that the kernel
 passes, L-BFGS stopped on convergence, and ``T = ceil(max|v0| / courant)`` time steps (no step moves a particle
-more than ``courant`` voxels: 1.5 for ``rk4``, 2 for ``flash``, 0.5 for ``euler`` and ``lagrangian``). A folded
-result is registered again with more steps and a smoother kernel
+more than ``courant`` voxels: 1.5 for ``rk4``, 2 for ``flash`` where a level is shot on its band, 0.5 for ``euler``
+and ``lagrangian``). A folded result is registered again with more steps and a smoother kernel
 (``--fold-retries``); if it still folds, the run ends with status 3, never as "registered".
 
 Exit status: 0 registered; 3 registered but folded (some DetJac <= 0: the map is not a
@@ -101,8 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     reg.add_argument(
         "--courant", type=_positive_float, default=None,
-        help="voxels per time step of the CFL rule (default: 1.5 for --method rk4, 2 for flash, 0.5 for euler and "
-             "lagrangian)",
+        help="voxels per time step of the CFL rule (default: that of the integrator shooting each level: 1.5 for rk4, "
+             "2 for the band of --method flash, 0.5 for euler and lagrangian)",
     )
     reg.add_argument("--max-steps", type=_positive_int, default=64, help="most time steps of the CFL rule")
     reg.add_argument(
