@@ -539,7 +539,7 @@ def register(
         flash_modes = _band_of(band.modes, shape)
         x = band.to_band(lvl_metric.apply(v_start, 0.5)).detach().clone().requires_grad_(True)
         # Trial points beyond what the integrator resolves are rejected before integrating them.
-        cap = cfl * max_steps if num_steps is None else STABLE_DISPLACEMENT_PER_STEP[method] * num_steps
+        cap = cfl * max_steps if num_steps is None else STABLE_DISPLACEMENT_PER_STEP[lvl_method] * num_steps
 
         on_band = lvl_method in BAND_SHOOTING_METHODS
         if on_band:
@@ -640,12 +640,13 @@ def register(
         return _level_method(method, _band_of(modes_used, spatial), spatial)
 
     def finish(v0: torch.Tensor, lvl_metric: FluidMetric, factor: float):
-        steps = steps_for(v0, level_courant(final_method(), factor))
+        lvl_method = final_method()
+        steps = steps_for(v0, level_courant(lvl_method, factor))
         with torch.no_grad():
             try:
                 modes = _band_of(modes_used, spatial)
-                band = {"modes": modes} if final_method() in BAND_SHOOTING_METHODS else {}
-                vs = shoot(v0, lvl_metric, num_steps=steps, method=final_method(), **band)
+                band = {"modes": modes} if lvl_method in BAND_SHOOTING_METHODS else {}
+                vs = shoot(v0, lvl_metric, num_steps=steps, method=lvl_method, **band)
             except NonFiniteError as err:
                 state["v_max"] = _max_norm(v0)
                 raise diverged(Diverged(len(history), "geodesic"), str(steps)) from err
