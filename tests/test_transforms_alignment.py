@@ -181,8 +181,61 @@ def test_recovers_known_affine_2d():
     assert err <= 1.0, f"mean displacement {err:.3f} pixels"
 
 
+def test_each_level_draws_at_least_min_samples_of_the_fixed_voxels():
+    import SimpleITK as sitk
+
+    from monai_igg.transforms.affine_registration import level_sampling_percentages
+
+    big = sitk.Image([200, 200, 160], sitk.sitkFloat32)  # 6.4e6 voxels; level 4: 50 x 50 x 40 = 1e5
+    assert level_sampling_percentages(big, None, (4, 2, 1), 0.25, 5000) == [0.25, 0.25, 0.25]
+    assert level_sampling_percentages(big, None, (8, 1), 0.25, 5000) == [5000 / (25 * 25 * 20), 0.25]
+    small = sitk.Image([40, 40], sitk.sitkFloat32)
+    assert level_sampling_percentages(small, None, (4, 2, 1), 0.25, 5000) == [1.0, 1.0, 1.0]
+    assert level_sampling_percentages(small, None, (4, 2, 1), 0.25, 0) == [0.25, 0.25, 0.25]
+    # a mask on its own grid: a quarter of its voxels inside, so a level draws 4x the share of its voxels
+    mask = sitk.Image([20, 40, 10], sitk.sitkUInt8)
+    mask[0:10, 0:20, 0:10] = 1
+    mid = sitk.Image([100, 100, 100], sitk.sitkFloat32)  # level 2: 50^3 = 125000 voxels, 31250 inside
+    assert level_sampling_percentages(mid, mask, (2,), 0.05, 5000) == [pytest.approx(5000 / 31250)]
+
+
+def test_a_small_image_reads_every_voxel_and_a_seed_draws_the_same_points():
+    """40 x 40 gives a 10 x 10 coarsest level: a 25 % draw there is 25 samples for a 32 x 32 joint histogram."""
+    import SimpleITK as sitk
+
+    shape = (40, 40)
+    aff = centered_affine(shape, (1.25, 1.25))
+    m = known_affine(2)
+    s_aff = centered_affine((44, 40), (1.4, 1.5), rot=rotation("z", 15))
+    tpl = MetaTensor(torch.from_numpy(sample(head_phantom, shape, aff))[None], affine=torch.tensor(aff))
+    src = MetaTensor(torch.from_numpy(sample(head_phantom, (44, 40), s_aff, world_map=np.linalg.inv(m)))[None],
+                     affine=torch.tensor(s_aff))
+
+    def estimate(min_samples, seed):
+        out = AffineAlign(tpl, random_seed=seed, min_samples=min_samples)(src)
+        return out.meta[DEFAULT_ALIGN_META_KEY]["world_ras"]
+
+    threads = sitk.ProcessObject.GetGlobalDefaultNumberOfThreads()
+    sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(1)  # ITK's multi-threaded sums differ at rounding level
+    try:
+        every = [estimate(5000, seed) for seed in (0, 1, None)]
+        drawn = [estimate(0, seed) for seed in (0, 0, 1)]
+    finally:
+        sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(threads)
+    # every voxel is read: no draw, so neither the seed nor None moves the estimate
+    np.testing.assert_array_equal(every[0], every[1])
+    np.testing.assert_array_equal(every[0], every[2])
+    # 25 % draws: seed 0 draws the same points each run (passed to ITK as it is, 0 would mean its wall clock)
+    np.testing.assert_array_equal(drawn[0], drawn[1])
+    assert np.abs(drawn[0] - drawn[2]).max() > 1e-6
+
+
 def test_bad_arguments():
     tpl = MetaTensor(torch.rand(1, 8, 8, 8))
+    with pytest.raises(ValueError, match="min_samples"):
+        AffineAlign(tpl, min_samples=-1)(MetaTensor(torch.rand(1, 8, 8, 8)))
+    with pytest.raises(ValueError, match="random_seed"):
+        AffineAlign(tpl, random_seed=2**32)(MetaTensor(torch.rand(1, 8, 8, 8)))
     with pytest.raises(ValueError, match="spatial dims"):
         AffineAlign(tpl)(MetaTensor(torch.rand(1, 8, 8)))
     with pytest.raises(ValueError, match="stages"):

@@ -174,21 +174,7 @@ def test_factory_argument_errors(files):
 
 def test_2d_inputs_without_slicing_and_batching(tmp_path):
     """2D images (e.g. slices exported offline) run every step in 2D; outputs collate in a DataLoader."""
-    import SimpleITK as sitk
-
-    # ITK sums the metric over threads in varying order; on this small pair that once sent the affine
-    # optimiser to another local optimum (a 1.6 degree rotation for 5). One thread makes the run reproducible.
-    threads = sitk.ProcessObject.GetGlobalDefaultNumberOfThreads()
-    sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(1)
-    try:
-        _check_2d_pipeline(tmp_path)
-    finally:
-        sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(threads)
-
-
-def _check_2d_pipeline(tmp_path):
     from monai.data import DataLoader, Dataset
-
 
     t_shape = (40, 40)
     t_aff = np.eye(4)

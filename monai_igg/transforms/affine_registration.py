@@ -53,6 +53,9 @@ __all__ = [
 
 #: metadata key under which the estimated template alignment is stored.
 DEFAULT_ALIGN_META_KEY = "igg_affine_to_template"
+# ITK's seeds are unsigned 32-bit and 0 means "seed from the wall clock" (sitk.sitkWallClock), so a user's
+# seed s is passed as s + 1
+_MAX_SEED = 2**32 - 2
 
 _INITIALIZERS = {
     "moments": sitk.CenteredTransformInitializerFilter.MOMENTS,
@@ -124,6 +127,40 @@ def _as_affine(tx: sitk.Transform, dims: int) -> sitk.AffineTransform:
     return out
 
 
+def level_sampling_percentages(
+    fixed: sitk.Image,
+    mask: sitk.Image | None,
+    shrink_factors: Sequence[int],
+    sampling_percentage: float,
+    min_samples: int,
+) -> list[float]:
+    """The metric's sampling percentage of each resolution level, so that each draws ``min_samples`` points.
+
+    Args:
+        fixed: the fixed image (its size sets each level's voxel count, shrunk like ITK's
+            ``ShrinkImageFilter``: ``max(1, size // factor)`` per axis).
+        mask: optional fixed mask; the samples that fall outside it are discarded by the metric,
+            so a level's count is its voxels times the fraction of the mask's voxels inside it.
+        shrink_factors: one per level, coarse to fine.
+        sampling_percentage: the requested percentage.
+        min_samples: the fewest samples of a level.
+
+    Returns:
+        one percentage in ``(0, 1]`` per level: ``min(1, max(sampling_percentage, min_samples / n))``
+        for a level of ``n`` voxels.
+    """
+    size = np.asarray(fixed.GetSize(), dtype=np.int64)
+    fraction = 1.0
+    if mask is not None:
+        inside = np.count_nonzero(sitk.GetArrayViewFromImage(mask))
+        fraction = max(float(inside) / float(np.prod(mask.GetSize())), 1e-12)  # the mask may have its own grid
+    out = []
+    for factor in shrink_factors:
+        n = float(np.maximum(size // int(factor), 1).prod()) * fraction
+        out.append(float(min(1.0, max(float(sampling_percentage), float(min_samples) / n))))
+    return out
+
+
 def register_affine(
     fixed: sitk.Image,
     moving: sitk.Image,
@@ -131,6 +168,7 @@ def register_affine(
     num_histogram_bins: int = 32,
     sampling_strategy: str = "random",
     sampling_percentage: float = 0.25,
+    min_samples: int = 5000,
     shrink_factors: Sequence[int] = (4, 2, 1),
     smoothing_sigmas: Sequence[float] = (2.0, 1.0, 0.0),
     smoothing_sigmas_in_physical_units: bool = False,
@@ -144,7 +182,7 @@ def register_affine(
     convergence_window_size: int = 10,
     initializer: str | None = "moments",
     fixed_mask: sitk.Image | None = None,
-    random_seed: int = 0,
+    random_seed: int | None = 0,
 ) -> tuple[sitk.AffineTransform, float]:
     """Estimate the affine ``T`` (fixed -> moving physical points) by Mattes MI, multi-resolution.
 
@@ -161,6 +199,12 @@ def register_affine(
         num_histogram_bins: Mattes mutual information bins.
         sampling_strategy: ``"random"``, ``"regular"`` or ``"none"`` (all voxels).
         sampling_percentage: fraction of fixed voxels used per iteration (ignored for ``"none"``).
+        min_samples: fewest metric samples of a resolution level: a level whose share of the fixed
+            voxels (inside ``fixed_mask``) is smaller takes ``min_samples`` of them, all where it has
+            fewer, and when every level would take all of its voxels the metric reads them all
+            (``"none"``, no random draw). A percentage alone leaves a small image's coarse levels a
+            few hundred samples for the 32 x 32 joint histogram, and the optimum then moves with the
+            draw and the machine's rounding. 0 applies ``sampling_percentage`` as it is.
         shrink_factors, smoothing_sigmas: one entry per resolution level (coarse to fine), used by
             every stage.
         smoothing_sigmas_in_physical_units: sigmas in mm instead of voxels.
@@ -175,10 +219,11 @@ def register_affine(
             optimizers.
         initializer: ``"moments"``, ``"geometry"`` or None (identity).
         fixed_mask: optional binary mask restricting the metric to fixed-image voxels.
-        random_seed: seed of the metric sampling. The sampled points are then fixed, but ITK sums
-            the metric over threads in varying order, so repeated runs can differ at rounding
-            level (set ``sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(1)`` for bitwise
-            reproducibility).
+        random_seed: seed of the metric sampling, in ``[0, 2**32 - 2]``: the same seed draws the same
+            points. None draws new points each run (ITK's wall-clock seed, which is ITK's seed 0, so
+            the seed given to ITK is ``random_seed + 1``). ITK still sums the metric over threads in
+            varying order, so repeated runs can differ at rounding level (set
+            ``sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(1)`` for bitwise reproducibility).
 
     Returns:
         the estimated ``sitk.AffineTransform`` and the final metric value.
@@ -203,6 +248,11 @@ def register_affine(
         raise ValueError(f"sampling_strategy must be one of {sorted(_SAMPLING)}, got {sampling_strategy!r}.")
     if not 0.0 < sampling_percentage <= 1.0:
         raise ValueError(f"sampling_percentage must be in (0, 1], got {sampling_percentage}.")
+    if int(min_samples) < 0:
+        raise ValueError(f"min_samples must be >= 0, got {min_samples}.")
+    if random_seed is not None and not 0 <= int(random_seed) <= _MAX_SEED:
+        raise ValueError(f"random_seed must be None or in [0, {_MAX_SEED}], got {random_seed}.")
+    itk_seed = sitk.sitkWallClock if random_seed is None else int(random_seed) + 1
     if optimizer not in _OPTIMIZERS:
         raise ValueError(f"optimizer must be one of {_OPTIMIZERS}, got {optimizer!r}.")
     if initializer is not None and initializer not in _INITIALIZERS:
@@ -221,6 +271,9 @@ def register_affine(
     fixed = sitk.Cast(fixed, sitk.sitkFloat32)
     moving = sitk.Cast(moving, sitk.sitkFloat32)
     mask = sitk.Cast(fixed_mask > 0, sitk.sitkUInt8) if fixed_mask is not None else None
+    percentages = level_sampling_percentages(fixed, mask, shrink_factors, sampling_percentage, min_samples)
+    if sampling_strategy != "none" and all(p >= 1.0 for p in percentages):
+        sampling_strategy = "none"
 
     tx: sitk.Transform | None = None
     value = float("nan")
@@ -243,7 +296,7 @@ def register_affine(
         reg.SetMetricAsMattesMutualInformation(numberOfHistogramBins=int(num_histogram_bins))
         reg.SetMetricSamplingStrategy(_SAMPLING[sampling_strategy])
         if sampling_strategy != "none":
-            reg.SetMetricSamplingPercentage(float(sampling_percentage), int(random_seed))
+            reg.SetMetricSamplingPercentagePerLevel(percentages, itk_seed)
         if mask is not None:
             reg.SetMetricFixedMask(mask)
         reg.SetInterpolator(sitk.sitkLinear)

@@ -54,7 +54,7 @@ class AffineAlign(InvertibleTransform):
             its metadata (``output_space="source"``), e.g. for atlas skull stripping in subject space.
         meta_key: metadata key of the estimate.
         channel: channel of the input used for registration.
-        stages, num_histogram_bins, sampling_strategy, sampling_percentage, shrink_factors,
+        stages, num_histogram_bins, sampling_strategy, sampling_percentage, min_samples, shrink_factors,
         smoothing_sigmas, smoothing_sigmas_in_physical_units, optimizer, learning_rate,
         num_iterations, min_step, relaxation_factor, gradient_magnitude_tolerance,
         convergence_minimum_value, convergence_window_size, initializer, random_seed: see
@@ -75,6 +75,7 @@ class AffineAlign(InvertibleTransform):
         num_histogram_bins: int = 32,
         sampling_strategy: str = "random",
         sampling_percentage: float = 0.25,
+        min_samples: int = 5000,
         shrink_factors: Sequence[int] = (4, 2, 1),
         smoothing_sigmas: Sequence[float] = (2.0, 1.0, 0.0),
         smoothing_sigmas_in_physical_units: bool = False,
@@ -87,7 +88,7 @@ class AffineAlign(InvertibleTransform):
         convergence_minimum_value: float = 1e-6,
         convergence_window_size: int = 10,
         initializer: str | None = "moments",
-        random_seed: int = 0,
+        random_seed: int | None = 0,
     ) -> None:
         self.template, self.template_affine, self.template_full_affine = load_reference(
             template, template_affine, "template"
@@ -108,6 +109,7 @@ class AffineAlign(InvertibleTransform):
             "num_histogram_bins": num_histogram_bins,
             "sampling_strategy": sampling_strategy,
             "sampling_percentage": sampling_percentage,
+            "min_samples": min_samples,
             "shrink_factors": shrink_factors,
             "smoothing_sigmas": smoothing_sigmas,
             "smoothing_sigmas_in_physical_units": smoothing_sigmas_in_physical_units,
