@@ -210,11 +210,13 @@ def _rhs(v: torch.Tensor, metric: FluidMetric) -> torch.Tensor:
 
 
 class _FourierStep:
-    """The full-resolution EPDiff right-hand side with the state kept as its real FFT ``v_hat``.
+    """The full-resolution EPDiff right-hand side with the state ``(v, m = L v)`` kept in space.
 
-    A stage needs ``v`` and ``m = L v`` in space (central differences and products) and returns
-    ``-K ad*_v m`` as a spectrum, so a stage costs one forward FFT (of ``ad*``) and two inverse ones
-    (``v``, ``m``): 1.5 round trips instead of the 2 of applying ``L`` and ``K`` to real fields.
+    A stage needs ``v`` and ``m`` in space (central differences and products) and returns
+    ``k = -K ad*_v m``. Its momentum needs no transform: ``L k = -ad*_v m``, so a stage's ``m`` is the
+    step's ``m`` plus the same combination of the earlier stages' ``-ad*`` as ``v`` takes of their ``k``
+    (``L K = I`` on every frequency, ``gamma > 0``). A stage therefore costs one round trip (the forward
+    FFT of ``ad*`` and the inverse of ``-K ad*``), where applying ``L`` to each new ``v`` cost 1.5.
     """
 
     def __init__(self, metric: FluidMetric, v0: torch.Tensor) -> None:
@@ -227,18 +229,15 @@ class _FourierStep:
     def momentum(self, vh: torch.Tensor) -> torch.Tensor:
         return torch.fft.irfftn(vh * self.lsym, s=self.shape, dim=self.dims)
 
-    def velocity(self, vh: torch.Tensor) -> torch.Tensor:
-        return torch.fft.irfftn(vh, s=self.shape, dim=self.dims)
-
     def rhs_hat(self, v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+        """``rfftn(-K ad*_v m)``."""
         return torch.fft.rfftn(_coadjoint_doubled(v, m), dim=self.dims) * self.kneg
 
-    def advance(self, vh: torch.Tensor, v: torch.Tensor, m: torch.Tensor, dt: float) -> torch.Tensor:
-        """``vh + dt * rhs_hat(v, m)`` as one pass over the spectrum (an Euler step)."""
-        return torch.addcmul(vh, torch.fft.rfftn(_coadjoint_doubled(v, m), dim=self.dims), self.kneg, value=dt)
-
-    def rhs_of(self, vh: torch.Tensor) -> torch.Tensor:
-        return self.rhs_hat(self.velocity(vh), self.momentum(vh))
+    def stage(self, v: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(2 ad*_v m, -K ad*_v m)`` in space: the momentum's and the velocity's rates are ``-a / 2`` and ``k``."""
+        a = _coadjoint_doubled(v, m)
+        k = torch.fft.irfftn(torch.fft.rfftn(a, dim=self.dims) * self.kneg, s=self.shape, dim=self.dims)
+        return a, k
 
 
 def _transport_momentum(m0: torch.Tensor, psi: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
@@ -382,25 +381,25 @@ def _integrate_epdiff(
         vh = torch.fft.rfftn(v0, dim=ops.dims)
         e0 = metric.energy_of_rfft(vh.detach(), ops.shape)
         m = ops.momentum(vh)
-        for step in range(num_steps):
+        del vh
+        for _ in range(num_steps):
             if method == "euler":
-                vh = ops.advance(vh, v, m, dt)
+                a, k = ops.stage(v, m)
+                v, m = torch.add(v, k, alpha=dt), torch.add(m, a, alpha=-0.5 * dt)
             else:
-                # accumulated as the stages come, so that a step holds a few spectra, not four
-                k = ops.rhs_hat(v, m)
-                acc = k
-                k = ops.rhs_of(torch.add(vh, k, alpha=0.5 * dt))
-                acc = torch.add(acc, k, alpha=2.0)
-                k = ops.rhs_of(torch.add(vh, k, alpha=0.5 * dt))
-                acc = torch.add(acc, k, alpha=2.0)
-                k = ops.rhs_of(torch.add(vh, k, alpha=dt))
-                vh = torch.add(vh, torch.add(acc, k), alpha=dt / 6.0)
-            v = ops.velocity(vh)
-            if step < num_steps - 1:
-                m = ops.momentum(vh)
+                # the stages' rates accumulated as they come, so that a step holds a few fields, not four of each
+                a, k = ops.stage(v, m)
+                acc_a, acc_k = a, k
+                for c, w in ((0.5, 2.0), (0.5, 2.0), (1.0, 1.0)):
+                    a, k = ops.stage(torch.add(v, k, alpha=c * dt), torch.add(m, a, alpha=-0.5 * c * dt))
+                    acc_a, acc_k = torch.add(acc_a, a, alpha=w), torch.add(acc_k, k, alpha=w)
+                v, m = torch.add(v, acc_k, alpha=dt / 6.0), torch.add(m, acc_a, alpha=-dt / 12.0)
+                del acc_a, acc_k
+            del a, k
             out.append(v)
-        # the drift check's energies by Parseval from the spectra at both ends: two FFTs fewer per shoot
-        energies = (e0, metric.energy_of_rfft(vh.detach(), ops.shape))
+        # the drift check's end energy (L v, v) from the momentum the loop holds: no transform
+        with torch.no_grad():
+            energies = (e0, (m * v).flatten(1).sum(1))
     else:
         grid = _identity_grid(tuple(v0.shape[2:]), v0.device, v0.dtype).unsqueeze(0)
         m0 = metric.apply(v0, 1.0)
