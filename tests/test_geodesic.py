@@ -69,7 +69,7 @@ def test_energy_of_rfft_is_energy(shape):
 
 @pytest.mark.parametrize("method", ["euler", "rk4"])
 def test_shoot_energy_check_uses_the_path_energies(method, monkeypatch):
-    """The drift ``shoot`` checks (taken from its spectra) is the one of the path it returns."""
+    """The drift ``shoot`` checks (from the spectrum of v0 and the momentum the loop holds) is its path's."""
     import monai_igg.geodesic.epdiff as epdiff
 
     seen = []
