@@ -206,7 +206,7 @@ def _rhs(v: torch.Tensor, metric: FluidMetric) -> torch.Tensor:
     if v.numel() == 0:
         return v.clone()
     ops = _FourierStep(metric, v)
-    return torch.fft.irfftn(ops.rhs_hat(v, ops.momentum(torch.fft.rfftn(v, dim=ops.dims))), s=ops.shape, dim=ops.dims)
+    return ops.stage(v, ops.momentum(torch.fft.rfftn(v, dim=ops.dims)))[1]
 
 
 class _FourierStep:
@@ -228,10 +228,6 @@ class _FourierStep:
 
     def momentum(self, vh: torch.Tensor) -> torch.Tensor:
         return torch.fft.irfftn(vh * self.lsym, s=self.shape, dim=self.dims)
-
-    def rhs_hat(self, v: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-        """``rfftn(-K ad*_v m)``."""
-        return torch.fft.rfftn(_coadjoint_doubled(v, m), dim=self.dims) * self.kneg
 
     def stage(self, v: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(2 ad*_v m, -K ad*_v m)`` in space: the momentum's and the velocity's rates are ``-a / 2`` and ``k``."""
