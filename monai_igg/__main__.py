@@ -16,7 +16,9 @@ input, or whose path is an existing directory, are refused before anything is wr
 with DetJac <= 0; also under its older name ``folding_fraction``), ``folded_voxels`` and
 ``detjac_min``.
 
-Defaults follow the image: the kernel width ``alpha = 3 max(1, N / 64)^2`` for an ``N``-voxel side, the
+Defaults follow the image: for an ``N``-voxel side, ``f = max(1, N / 64)``, a kernel ``f`` times as long as the
+paper's on 64^2 (``alpha / gamma = 3 f^2``) whose prior weighs ``f^-2`` as much (velocities in voxels grow with
+``f``), the
 image's grid (``--levels`` adds a coarse-to-fine pyramid), only the Fourier modes of the unknown that the kernel
 passes, L-BFGS stopped on convergence, and ``T = ceil(max|v0| / courant)`` time steps (no step moves a particle
 more than ``courant`` voxels: 1.5 for ``rk4``, 2 for ``flash`` where a level is shot on its band, 0.5 for ``euler``
@@ -90,9 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument("--demo-size", type=_positive_int, default=64, help="size of the demo images (default 64)")
     reg.add_argument(
         "--alpha", type=_positive_float, default=None,
-        help="metric: weight of the Laplacian (default: 3 * max(1, max(S) / 64)^2, the kernel follows the image size)",
+        help="metric: weight of the Laplacian (default: 3 f^(4/3), f = max(1, max(S) / 64): the kernel follows the "
+             "image size; giving any of --alpha, --gamma, --power sets the metric to exactly these values, 3 / 1 / 3 "
+             "for the others)",
     )
-    reg.add_argument("--gamma", type=_positive_float, default=None, help="metric: weight of the identity (default 1)")
+    reg.add_argument("--gamma", type=_positive_float, default=None,
+                     help="metric: weight of the identity (default f^(-2/3))")
     reg.add_argument("--power", type=_positive_float, default=None, help="metric: exponent of L (default 3)")
     reg.add_argument("--sigma", type=_positive_float, default=0.02, help="image noise level, intensities in [0, 1]")
     reg.add_argument(

@@ -69,8 +69,12 @@ def test_cfl_rule_in_register_follows_the_result():
 
 
 def test_size_rules():
-    assert default_metric((64, 64)).alpha == 3.0 and default_metric((32, 32)).alpha == 3.0
-    assert default_metric((256, 200)).alpha == pytest.approx(48.0)
+    assert default_metric((64, 64)).config() == METRIC.config() == default_metric((32, 32)).config()
+    # 4x the voxels per side: a kernel 4x as long, and L weighs 4^-2 as much
+    wide = default_metric((256, 200))
+    assert wide.alpha / wide.gamma == pytest.approx(48.0) and wide.power == 3.0
+    reference = FluidMetric(alpha=48.0)
+    assert torch.allclose(wide.symbol((256, 200)), reference.symbol((256, 200)) / 16, rtol=1e-5)
     assert default_levels((16, 16)) == 1 and default_levels((64, 64)) == 2 and default_levels((257, 221)) == 3
     assert level_shapes((257, 221), 3) == [(65, 56), (129, 111), (257, 221)]
     # the same continuous operator: the coarse symbol at the coarse frequency equals the fine one
@@ -83,6 +87,26 @@ def test_size_rules():
     assert default_modes(METRIC, (64, 64)) == (64, 64)
     wide = default_modes(FluidMetric(alpha=48.0), (256, 200))
     assert all(m % 2 == 1 and m < n for m, n in zip(wide, (256, 200)))
+
+
+def test_size_rule_keeps_the_prior_of_the_anatomy():
+    """The same smooth field of the anatomy (in voxels of each grid) on 64^2 and on 256^2 costs the same prior per
+    voxel under ``default_metric``, so its balance with an image term, also a sum over voxels, does not change with
+    the resolution. The rule before (alpha scaled, gamma kept) made it 16x dearer on the finer grid."""
+    g = torch.Generator().manual_seed(0)
+    coarse = torch.zeros(1, 2, 64, 64, dtype=torch.float64)
+    coarse_hat = torch.fft.fft2(coarse)
+    low = torch.randn(1, 2, 7, 7, dtype=torch.complex128, generator=g)  # |k| <= 3 per axis
+    coarse_hat[..., :4, :4], coarse_hat[..., -3:, :4] = low[..., :4, :4], low[..., 4:, :4]
+    coarse_hat[..., :4, -3:], coarse_hat[..., -3:, -3:] = low[..., :4, 4:], low[..., 4:, 4:]
+    coarse = torch.fft.ifft2(coarse_hat).real
+    from monai_igg.geodesic.spectral import fourier_upsample
+
+    fine = 4.0 * fourier_upsample(coarse, (256, 256))  # the same motion, in voxels 4x smaller
+    per_voxel = [default_metric(v.shape[2:]).energy(v) / v[0, 0].numel() for v in (coarse, fine)]
+    assert float(per_voxel[1] / per_voxel[0]) == pytest.approx(1.0, rel=0.03)
+    kept_gamma = FluidMetric(alpha=48.0).energy(fine) / fine[0, 0].numel()
+    assert float(kept_gamma / per_voxel[0]) > 10.0
 
 
 def test_band_limited_unknown_stays_in_the_band():

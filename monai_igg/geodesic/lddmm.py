@@ -334,9 +334,10 @@ def register(
     Args:
         source: template images ``s``, ``(B, C, *S)``.
         target: target images ``f``, ``(B, C, *S)``.
-        metric: :class:`FluidMetric` of the prior on the grid ``S``; None: the size rule
-            ``alpha = 3 max(1, max(S) / 64)^2``, ``gamma = 1``, ``power = 3``
-            (:func:`~monai_igg.geodesic.registration_schedule.default_metric`).
+        metric: :class:`FluidMetric` of the prior on the grid ``S``; None: the size rule, the paper's
+            ``FluidMetric(3, 1, 3)`` of a 64-voxel side carried to ``S``: with ``f = max(1, max(S) / 64)``, a kernel
+            ``f`` times as long (``alpha / gamma = 3 f^2``) and ``L`` weighing ``f^-2`` as much, which keeps the
+            prior's balance with the image term (:func:`~monai_igg.geodesic.registration_schedule.default_metric`).
         num_steps: time steps T of the geodesic; None: the CFL rule ``T = ceil(max|v0| / courant)``
             clamped to ``[3, max_steps]``, evaluated for every trial ``v0``.
         sigma: noise level of the image term (intensity units); smaller trusts the images more.

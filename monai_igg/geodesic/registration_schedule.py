@@ -6,8 +6,10 @@ Geodesic shooting has three knobs that a fixed default gets wrong on images of a
   must stay well below one voxel to be accurate (and below ~2.8 to be stable at all, the RK4 bound on
   the imaginary axis for the advection term ``(v . grad)``, whose largest eigenvalue on the periodic
   central-difference grid is ``i max|v|``): :func:`cfl_num_steps`;
-- the kernel width: ``alpha`` is a squared length in voxels, so the same anatomy imaged with twice the
-  voxels per side needs four times the alpha to be regularised alike: :func:`default_metric`;
+- the kernel width and the prior's weight: ``sqrt(alpha / gamma)`` is a length in voxels, so the same anatomy
+  imaged with twice the voxels per side needs a kernel twice as long, and its velocities (in voxels) are twice as
+  large, so the prior must weigh a quarter as much to keep its balance with the image term:
+  :func:`default_metric`;
 - the coarse-to-fine pyramid and the number of Fourier modes of the unknown:
   :func:`default_levels`, :func:`level_shapes`, :func:`default_modes`; the band-limited unknown itself
   (:class:`BandLimited`) and the move of a velocity between grids (:func:`resample_velocity`).
@@ -69,7 +71,7 @@ REFERENCE_SIZE = 64
 STABLE_DISPLACEMENT_PER_STEP = {"rk4": 2.0, "lagrangian": 2.0, "euler": 0.5, "flash": 2.0}
 #: ``register(method="flash")`` without ``modes``: the modes of the unknown whose ``K^(1/2)`` gain is >= 14 % of the
 #: constant mode's (:func:`default_modes` at this ``rtol``). That is |k| <= 10 (21 modes) per axis on 64 voxels with
-#: alpha = 3, and 17-21 modes at any size under the alpha size rule of :func:`default_metric` (the kernel's length
+#: alpha = 3, and 17-21 modes at any size under the size rule of :func:`default_metric` (the kernel's length
 #: is a fixed fraction of the field of view), which keeps the band's padded grid small enough to pay. Chosen on the
 #: 64^3 demo and B-spline pairs of seeds 0-1 among 17, 21 and 25 modes: 21 gave the residual of full-resolution RK4
 #: with every mode, or a lower one, in about half its time (``docs/performance.md``).
@@ -122,12 +124,23 @@ def default_metric(
     power: float = 3.0,
     reference_size: int = REFERENCE_SIZE,
 ) -> FluidMetric:
-    """The fluid metric with its width scaled to the image: ``alpha * max(1, N / reference_size)^2``.
+    """The fluid metric of the reference grid, carried to the image's grid: the same prior on the anatomy.
 
-    ``N`` is the largest side of ``spatial_shape``. ``alpha`` multiplies the Laplacian, so its square
-    root is the kernel's length in voxels; scaling it with ``N^2`` keeps that length a fixed fraction of
-    the field of view, which is what makes a kernel chosen on a 64^2 image regularise a 256^2 scan of the
-    same anatomy alike. Smaller images keep ``alpha`` (a narrower kernel than 1.7 voxels aliases).
+    With ``f = max(1, N / reference_size)`` for the largest side ``N`` of ``spatial_shape``, it returns
+    ``alpha' = alpha f^(2 - 2 / power)`` and ``gamma' = gamma f^(-2 / power)``:
+
+    - the kernel's length ``sqrt(alpha' / gamma') = f sqrt(alpha / gamma)`` voxels is a fixed fraction of the
+      field of view, so a kernel chosen on a 64^2 image smooths a 256^2 scan of the same anatomy alike;
+    - ``L' = (gamma' - alpha' Lap)^power = f^-2 (gamma - alpha f^2 Lap)^power``. A velocity in voxels is ``f``
+      times larger on the finer grid, so its prior ``(L v, v)`` would grow ``f^2`` times faster than the image
+      term, both sums over the voxels; the factor ``f^-2`` keeps their balance. Without it (``gamma' = gamma``,
+      the rule before) the 257 x 221 slice of ``benchmarks/registration.py`` was regularised 16 times more
+      than the 64^2 images the defaults were chosen on: residual 0.286 against 0.049 now, error of
+      ``phi_1^-1`` 0.554 against 0.341 voxels (``docs/performance.md``).
+
+    Scaling ``L`` does not change a geodesic (EPDiff's ``v_t = -K ad*_v (L v)`` is invariant under it), its band or
+    its time steps: only the weight of the prior. Smaller images keep the metric (a narrower kernel than
+    1.7 voxels aliases).
 
     Args:
         spatial_shape: image size ``S``.
@@ -138,8 +151,11 @@ def default_metric(
         a :class:`FluidMetric`.
     """
     n = max(int(s) for s in spatial_shape)
-    scale = max(1.0, n / float(reference_size)) ** 2
-    return FluidMetric(alpha=alpha * scale, gamma=gamma, power=power)
+    f = max(1.0, n / float(reference_size))
+    if f == 1.0:
+        return FluidMetric(alpha=alpha, gamma=gamma, power=power)
+    weight = f ** (-2.0 / power)  # (gamma, alpha) scaled by it scale L by f^-2
+    return FluidMetric(alpha=alpha * f**2 * weight, gamma=gamma * weight, power=power)
 
 
 def default_levels(spatial_shape: Sequence[int], min_size: int = 32, max_levels: int = 4) -> int:
