@@ -150,16 +150,24 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# The command line reads and writes its NIfTI files with nibabel, the library that MONAI's ``NibabelReader`` and
+# ``NibabelWriter`` wrap, and never imports ``monai``: the package's import loads every MONAI submodule, which took
+# 19 s on a 2-core machine, where registering a 257 x 221 slice takes about 1 s. The arrays, affines and headers are
+# those of MONAI's reader and writer (tests/test_cli_register.py compares them).
+
+
 def _load_nifti(path: str, name: str):
-    from monai.transforms import LoadImage
+    import nibabel as nib
 
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{name} image not found: {p}")
     try:
-        img = LoadImage(image_only=True, dtype=np.float32)(str(p))  # MONAI's reader, as everywhere else
-        data = np.asarray(img.numpy(), dtype=np.float32)
-    except Exception as err:  # the readers raise several types for truncated / corrupt files
+        img = nib.load(str(p))
+        # dataobj applies the header's scl_slope / scl_inter, as MONAI's reader does
+        data = np.asarray(img.dataobj, dtype=np.float32)
+        affine = np.asarray(img.affine, dtype=np.float64)
+    except Exception as err:  # nibabel raises several types for truncated / corrupt files
         raise ValueError(f"{name} image {p} could not be read as NIfTI: {err}") from err
     # 2D images are often stored as (X, Y, 1): drop trailing singleton axes, keep 2 or 3 dims.
     while data.ndim > 2 and data.shape[-1] == 1:
@@ -170,14 +178,18 @@ def _load_nifti(path: str, name: str):
         raise ValueError(f"{name} image {p} is empty, shape {data.shape}.")
     if not np.isfinite(data).all():
         raise ValueError(f"{name} image {p} contains {int((~np.isfinite(data)).sum())} NaN/Inf voxels.")
-    return data, np.asarray(img.affine.numpy(), dtype=np.float64)
+    return data, affine
 
 
 def _save_nifti(array: np.ndarray, affine: np.ndarray, path: Path) -> None:
-    """A scalar image through the package's one writer (MONAI's ``NibabelWriter``)."""
-    from monai_igg.data.io import save_image
+    """A scalar image ``(*S)``, float32, with the header MONAI's ``NibabelWriter`` gives it (qform and sform from
+    ``affine``)."""
+    import nibabel as nib
 
-    save_image(np.asarray(array, dtype=np.float32), path, affine)
+    image = nib.Nifti1Image(np.ascontiguousarray(array, dtype=np.float32), affine)
+    image.set_qform(affine, code=1)
+    image.set_sform(affine, code=1)
+    nib.save(image, str(path))
 
 
 def _save_vector_nifti(array: np.ndarray, affine: np.ndarray, path: Path) -> None:

@@ -126,3 +126,41 @@ def test_register_fft_pad(tmp_path):
     assert main(["register", "--demo", "--demo-size", "29", "--out", str(plain), "--quiet"]) == 0
     assert json.loads((plain / "summary.json").read_text())["fft_pad"] is False
     assert not np.allclose(nib.load(out / "v0.nii.gz").get_fdata(), nib.load(plain / "v0.nii.gz").get_fdata())
+
+
+def test_register_files_without_importing_monai(tmp_path):
+    """Registering files never imports ``monai`` (its package import loads every submodule, many seconds); what the
+    command line reads and writes is what MONAI's reader and writer give."""
+    src, tgt = _pair((16, 12))
+    affine = np.array([[0.0, -1.2, 0.0, 10.0], [0.9, 0.0, 0.0, -5.0], [0.0, 0.0, 2.0, 3.0], [0, 0, 0, 1.0]])
+    # stored as (X, Y, 1) int16 with a scale: the reader applies scl_slope / scl_inter
+    image = nib.Nifti1Image(np.round(src * 50).astype(np.int16)[..., None], affine)
+    image.header.set_slope_inter(0.02, 1.5)
+    nib.save(image, tmp_path / "s.nii.gz")
+    nib.save(nib.Nifti1Image(tgt.astype(np.float32), affine), tmp_path / "t.nii.gz")
+    out = tmp_path / "out"
+    code = (
+        "import sys\n"
+        "from monai_igg.__main__ import main\n"
+        f"rc = main(['register', {str(tmp_path / 's.nii.gz')!r}, {str(tmp_path / 't.nii.gz')!r}, '--out', "
+        f"{str(out)!r}, '--max-iter', '5', '--quiet'])\n"
+        "print(rc, 'monai' in sys.modules)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split()[-2:] == ["0", "False"]
+
+    from monai.transforms import LoadImage
+
+    from monai_igg.__main__ import _load_nifti
+    from monai_igg.data.io import save_image
+
+    data, aff = _load_nifti(str(tmp_path / "s.nii.gz"), "source")
+    reference = LoadImage(image_only=True, dtype=np.float32)(str(tmp_path / "s.nii.gz"))
+    assert np.array_equal(data, np.asarray(reference)[..., 0]) and np.allclose(aff, reference.affine.numpy())
+    assert np.allclose(data, np.round(src * 50) * 0.02 + 1.5, atol=1e-4)
+    warped = nib.load(out / "warped.nii.gz")
+    save_image(np.asarray(warped.dataobj), tmp_path / "monai.nii.gz", affine)
+    ours, theirs = warped.header, nib.load(tmp_path / "monai.nii.gz").header
+    differ = [k for k in ours.keys() if not np.array_equal(ours[k], theirs[k], equal_nan=k.startswith("scl"))]
+    assert differ == [] and np.allclose(warped.affine, affine)
