@@ -20,8 +20,9 @@ scaled (the Sobolev-gradient trick); on top of it, by default:
 - a CFL rule for the time grid: ``T = ceil(max|v0| / courant)`` steps, so that no step moves a particle
   more than ``courant`` voxels (1.5 for RK4, 2 for FLASH, 0.5 for Euler and the semi-Lagrangian scheme:
   :data:`~monai_igg.geodesic.registration_schedule.COURANT_BY_METHOD`); re-evaluated at every energy evaluation;
-- a kernel width that follows the image size (when ``metric`` is None,
-  :func:`~monai_igg.geodesic.registration_schedule.default_metric`);
+- a metric that follows the image size (when ``metric`` is None,
+  :func:`~monai_igg.geodesic.registration_schedule.default_metric`): a kernel whose length is a fixed fraction of
+  the field of view, and a prior whose balance with the image term does not change with the resolution;
 - a folded result (``min det D phi_1 <= 0``) is registered again with half the Courant number and,
   when the metric was chosen by the rule, a 4x wider ``alpha``, at most ``fold_retries`` times; what was
   done is listed in ``RegistrationResult.retries``;
