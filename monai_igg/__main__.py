@@ -131,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     reg.add_argument(
         "--modes", type=_positive_int, default=None,
-        help="Fourier modes per axis of the unknown (default: those K^(1/2) passes at >= 14 %% of its gain where "
+        help="Fourier modes per axis of the unknown (default: those K^(1/2) passes at >= 20 %% of its gain where "
         "the trial geodesics are shot on the band, >= 1 %% elsewhere)",
     )
     reg.add_argument(

@@ -410,7 +410,7 @@ def test_flash_register_recovers_the_geodesic_like_rk4():
 
 
 def test_default_shoots_on_the_band_where_it_pays_and_is_rk4_elsewhere():
-    """The default ``method="flash"``: a 32^3 level's 14 % band (11 modes, padded to 16^3, an eighth of the grid) is
+    """The default ``method="flash"``: a 32^3 level's 20 % band (9 modes, padded to 15^3, a tenth of the grid) is
     shot on the band and recovers the pair as well as full-resolution RK4; on 64^2 the band would be a quarter of the
     grid (and 64^2 is below ``MIN_BAND_VOXELS``), and the default is exactly ``method="rk4"`` with the 1 % unknown."""
     from monai_igg.geodesic.lddmm import _band_of, _shoots_on_band
@@ -425,7 +425,7 @@ def test_default_shoots_on_the_band_where_it_pays_and_is_rk4_elsewhere():
     auto = register(src, tgt, sigma=0.02)
     rk4 = register(src, tgt, sigma=0.02, method="rk4")
     band = default_modes(auto.metric, (32, 32, 32), rtol=FLASH_MODES_RTOL)
-    assert auto.method == "flash" and auto.modes == band == (11, 11, 11) and rk4.modes == (32, 32, 32)
+    assert auto.method == "flash" and auto.modes == band == (9, 9, 9) and rk4.modes == (32, 32, 32)
     assert _shoots_on_band("flash", _band_of(band, (32,) * 3), (32,) * 3)
     assert float(auto.detjac.min()) > 0
     assert _residual(auto, src, tgt) < 1.1 * _residual(rk4, src, tgt)

@@ -31,8 +31,8 @@ scaled (the Sobolev-gradient trick); on top of it, by default:
 - ``method="flash"`` (the default): the unknown is band-limited already, so each trial geodesic is shot on its band
   (:func:`~monai_igg.geodesic.flash.shoot_band`, the full-resolution model restricted to the band) and its
   flow integrated on the smallest grid that holds the band twice over; only the warp runs at full resolution. Its
-  band, when ``modes`` is None, holds the modes that ``K^(1/2)`` passes at >= 14 % of its gain (21 per axis at 64^3,
-  17-21 at any size under the kernel's size rule), where RK4's unknown keeps those at >= 1 %.
+  band, when ``modes`` is None, holds the modes that ``K^(1/2)`` passes at >= 20 % of its gain (17 per axis at 64^3,
+  15-17 at any size under the kernel's size rule), where RK4's unknown keeps those at >= 1 %.
   A level whose zero-padded band exceeds :data:`BAND_GRID_FRACTION` of its grid, or with fewer than
   :data:`MIN_BAND_VOXELS` voxels (2D grids below about 180^2, 3D below 32^3), is registered exactly as with ``"rk4"``
   instead, where the band would cost more. The result
@@ -368,8 +368,8 @@ def register(
             1.2-3.6x less time on 23 pairs (``docs/performance.md``).
         modes: Fourier modes per axis of the unknown on the finest grid (an int or one per axis, made odd;
             >= the side: all); None: the modes ``K^(1/2)`` passes at >= 1 % of its gain, and for a level shot on
-            its band (``"flash"``) those at >= 14 % (:data:`~monai_igg.geodesic.registration_schedule.FLASH_MODES_RTOL`:
-            21 per axis at 64^3).
+            its band (``"flash"``) those at >= 20 % (:data:`~monai_igg.geodesic.registration_schedule.FLASH_MODES_RTOL`:
+            17 per axis at 64^3).
         courant: voxels per time step of the CFL rule (used when ``num_steps`` is None); None: the integrator's
             entry of :data:`~monai_igg.geodesic.registration_schedule.COURANT_BY_METHOD` (1.5 for ``"rk4"``, 2 for
             ``"flash"``, 0.5 for ``"euler"`` and ``"lagrangian"``).

@@ -50,8 +50,9 @@ __all__ = [
 # Voxels a particle may move per time step under the default rule (accurate, far from the limit), per integrator.
 # RK4 is stable up to |lambda dt| = 2.83 on the imaginary axis. With the central differences of the full-resolution
 # integrator |lambda| <= max|v| (the symbol sin k), so "rk4" at 1.5 voxels per step keeps a margin of almost 2. On the
-# band ("flash") the highest kept frequency bounds the symbol: sin(2 pi 10 / 64) = 0.83 for the 21 modes at 64^3, less
-# on larger grids, so 2 voxels per step keep |lambda dt| <= 1.7 there. Against 1 voxel per step for both and a floor of
+# band ("flash") the highest kept frequency bounds the symbol: sin(2 pi 8 / 64) = 0.71 for the 17 modes at 64^3 (0.83
+# for the 21 modes with which the number was chosen), less on larger grids, so 2 voxels per step keep |lambda dt| <= 1.7
+# there. Against 1 voxel per step for both and a floor of
 # 4 steps (the release before), on the demo and B-spline pairs of the registration benchmark (seeds 0 and 1 developed
 # on; seed 2, the MNI 104^3 grid and 10-voxel pairs held out) these rules and a floor of MIN_STEPS = 3 gave the
 # error of phi_1^-1 within 2.2 % (2.6 % on a 10-voxel 64^2 pair that folded at its first try under both rules; within
@@ -69,13 +70,16 @@ REFERENCE_SIZE = 64
 # steps of the line search when the step count is fixed): RK4 is stable up to |lambda dt| = 2.83 on the
 # imaginary axis; forward Euler is never stable there, only the metric's damping keeps it finite.
 STABLE_DISPLACEMENT_PER_STEP = {"rk4": 2.0, "lagrangian": 2.0, "euler": 0.5, "flash": 2.0}
-#: ``register(method="flash")`` without ``modes``: the modes of the unknown whose ``K^(1/2)`` gain is >= 14 % of the
-#: constant mode's (:func:`default_modes` at this ``rtol``). That is |k| <= 10 (21 modes) per axis on 64 voxels with
-#: alpha = 3, and 17-21 modes at any size under the size rule of :func:`default_metric` (the kernel's length
-#: is a fixed fraction of the field of view), which keeps the band's padded grid small enough to pay. Chosen on the
-#: 64^3 demo and B-spline pairs of seeds 0-1 among 17, 21 and 25 modes: 21 gave the residual of full-resolution RK4
-#: with every mode, or a lower one, in about half its time (``docs/performance.md``).
-FLASH_MODES_RTOL = 0.14
+#: ``register(method="flash")`` without ``modes``: the modes of the unknown whose ``K^(1/2)`` gain is >= 20 % of the
+#: constant mode's (:func:`default_modes` at this ``rtol``). That is |k| <= 8 (17 modes) per axis on 64 voxels with
+#: alpha = 3, and 17 x 15 to 17 modes at any size under the size rule of :func:`default_metric` (the kernel's length
+#: is a fixed fraction of the field of view), which keeps the band's padded grid small. 14 % (21 modes at 64^3,
+#: 19 at 80^3-104^3) until this release: against it, on 18 3D pairs (64^3 demo pairs of 3 and 6 voxels and B-spline
+#: pairs, seeds 0-3; an 80^3 demo pair and B-spline pair, the 96^3 B-spline pairs of seeds 4-5, the MNI 104^3 pairs;
+#: the pairs of seeds 3 and 5 and the 80^3 pairs held out), the error of phi_1^-1 stayed within 0.7 % (lower on every
+#: 64^3 pair), the residual within 9 % (higher at 104^3), in 1.1-1.5x less time on 9 of 10 timed pairs; on the
+#: 257 x 221 B-spline slices of seeds 0-4 the error stayed within 2.5 % (``docs/performance.md``).
+FLASH_MODES_RTOL = 0.2
 
 
 def _max_speed(v: torch.Tensor) -> float:
