@@ -139,9 +139,9 @@ def default_metric(
       times larger on the finer grid, so its prior ``(L v, v)`` would grow ``f^2`` times faster than the image
       term, both sums over the voxels; the factor ``f^-2`` keeps their balance. Without it (``gamma' = gamma``,
       the rule before) the 257 x 221 slice of ``benchmarks/registration.py`` was regularised 16 times more
-      than the 64^2 images the defaults were chosen on: residual 0.286 against 0.049 with this rule (the band of
-      14 % of :data:`FLASH_MODES_RTOL`'s release before), error of ``phi_1^-1`` 0.554 against 0.341 voxels
-      (``docs/performance.md``).
+      than the 64^2 images the defaults were chosen on: residual 0.286 against 0.049 with this rule, error of
+      ``phi_1^-1`` 0.554 against 0.341 voxels, both with the band of 14 % that :data:`FLASH_MODES_RTOL` was before
+      this release (``docs/performance.md``).
 
     Scaling ``L`` does not change a geodesic (EPDiff's ``v_t = -K ad*_v (L v)`` is invariant under it), its band or
     its time steps: only the weight of the prior. Smaller images keep the metric (a narrower kernel than
