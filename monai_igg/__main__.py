@@ -182,24 +182,15 @@ def _load_nifti(path: str, name: str):
 
 
 def _save_nifti(array: np.ndarray, affine: np.ndarray, path: Path) -> None:
-    """A scalar image ``(*S)``, float32, with the header MONAI's ``NibabelWriter`` gives it (qform and sform from
-    ``affine``)."""
+    """A scalar image ``(*S)`` or ``v0`` as a plain ``(*S, D)`` field (components last, voxel units, the CLI's
+    documented layout), float32, with the header MONAI's ``NibabelWriter`` gives a scalar image (qform and sform from
+    ``affine``). MONAI's writers would treat the trailing component axis of a 2D field as a third spatial axis."""
     import nibabel as nib
 
     image = nib.Nifti1Image(np.ascontiguousarray(array, dtype=np.float32), affine)
     image.set_qform(affine, code=1)
     image.set_sform(affine, code=1)
     nib.save(image, str(path))
-
-
-def _save_vector_nifti(array: np.ndarray, affine: np.ndarray, path: Path) -> None:
-    """``v0`` as a plain ``(*S, D)`` NIfTI (components last, voxel units), the CLI's documented layout.
-
-    Written with nibabel: MONAI's writers treat the trailing component axis of a 2D field as a third spatial axis.
-    """
-    import nibabel as nib
-
-    nib.save(nib.Nifti1Image(np.asarray(array, dtype=np.float32), affine), str(path))
 
 
 def _overview_png(source, target, warped, detjac, path: Path) -> None:
@@ -442,7 +433,7 @@ def _run_register(args) -> dict:
         summary["v0_relative_error_vs_ground_truth"] = float(np.linalg.norm(est - true_v0) / np.linalg.norm(true_v0))
 
     writers: dict[Path, Callable[[Path], None]] = {
-        paths["v0.nii.gz"]: lambda p: _save_vector_nifti(v0, affine, p),
+        paths["v0.nii.gz"]: lambda p: _save_nifti(v0, affine, p),
         paths["warped.nii.gz"]: lambda p: _save_nifti(warped, affine, p),
         paths["detjac.nii.gz"]: lambda p: _save_nifti(detjac, affine, p),
         paths["overview.png"]: lambda p: _overview_png(source, target, warped, detjac, p),

@@ -15,10 +15,12 @@ from monai_igg.geodesic import (
     default_levels,
     default_metric,
     default_modes,
+    from_band,
     integrate,
     register,
     registration_energy,
     shoot,
+    to_band,
     warp,
 )
 from monai_igg.geodesic.optimizers import TrialRejected, minimize_lbfgs
@@ -94,15 +96,10 @@ def test_size_rule_keeps_the_prior_of_the_anatomy():
     voxel under ``default_metric``, so its balance with an image term, also a sum over voxels, does not change with
     the resolution. The rule before (alpha scaled, gamma kept) made it 16x dearer on the finer grid."""
     g = torch.Generator().manual_seed(0)
-    coarse = torch.zeros(1, 2, 64, 64, dtype=torch.float64)
-    coarse_hat = torch.fft.fft2(coarse)
-    low = torch.randn(1, 2, 7, 7, dtype=torch.complex128, generator=g)  # |k| <= 3 per axis
-    coarse_hat[..., :4, :4], coarse_hat[..., -3:, :4] = low[..., :4, :4], low[..., 4:, :4]
-    coarse_hat[..., :4, -3:], coarse_hat[..., -3:, -3:] = low[..., :4, 4:], low[..., 4:, 4:]
-    coarse = torch.fft.ifft2(coarse_hat).real
-    from monai_igg.geodesic.spectral import fourier_upsample
-
-    fine = 4.0 * fourier_upsample(coarse, (256, 256))  # the same motion, in voxels 4x smaller
+    # a smooth field (|k| <= 3 per axis): its series coefficients do not depend on the grid it is sampled on
+    band = to_band(torch.randn(1, 2, 64, 64, dtype=torch.float64, generator=g), 7)
+    coarse = from_band(band, (64, 64))
+    fine = 4.0 * from_band(band, (256, 256))  # the same motion, in voxels 4x smaller
     per_voxel = [default_metric(v.shape[2:]).energy(v) / v[0, 0].numel() for v in (coarse, fine)]
     assert float(per_voxel[1] / per_voxel[0]) == pytest.approx(1.0, rel=0.03)
     kept_gamma = FluidMetric(alpha=48.0).energy(fine) / fine[0, 0].numel()
@@ -373,8 +370,6 @@ def test_real_bspline_pair_registers_without_folding():
 
 
 def test_flash_energy_is_the_rk4_energy_of_a_band_limited_v0():
-    from monai_igg.geodesic import from_band, to_band
-
     src, tgt, v = _pair((64, 64), 3.0, seed=2)
     v = from_band(to_band(v.double(), 21), (64, 64))  # a v0 in the band (21, 21)
     src, tgt = src.double(), tgt.double()

@@ -157,8 +157,6 @@ def default_metric(
     """
     n = max(int(s) for s in spatial_shape)
     f = max(1.0, n / float(reference_size))
-    if f == 1.0:
-        return FluidMetric(alpha=alpha, gamma=gamma, power=power)
     weight = f ** (-2.0 / power)  # (gamma, alpha) scaled by it scale L by f^-2
     return FluidMetric(alpha=alpha * f**2 * weight, gamma=gamma * weight, power=power)
 
