@@ -2,6 +2,7 @@
 
     python -m monai_igg register SOURCE.nii.gz TARGET.nii.gz --out DIR [--sigma 0.02 ...]
     python -m monai_igg register --demo --out DIR
+    python -m monai_igg generate T1.nii.gz --instruction TEXT --output_dir DIR [--overwrite ...]
 
 ``register`` runs LDDMM by geodesic shooting (:func:`monai_igg.geodesic.register`) on two images
 defined on the same voxel grid (2D or 3D NIfTI) and writes, with the source's affine:
@@ -77,7 +78,10 @@ def _positive_int(text: str) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``python -m monai_igg`` parser (sub-command ``register``)."""
-    parser = argparse.ArgumentParser(prog="python -m monai_igg", description=__doc__.split("\n\n")[0])
+    # the program name is what the user typed: `monai-igg` (the console script) or `python -m monai_igg`
+    invoked = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else ""
+    prog = "python -m monai_igg" if invoked in ("", "__main__.py", "-c") else invoked
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     reg = sub.add_parser(
         "register",
@@ -147,7 +151,80 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument("--no-normalize", action="store_true", help="keep raw intensities (else joint [0, 1] scaling)")
     reg.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="torch device")
     reg.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_generate(sub)
     return parser
+
+
+GENERATE_DESCRIPTION = """\
+Sample futures of your own 3D T1 for an instruction and write them on the scan's own grid.
+
+The scan may have any orientation, voxel size and field of view, with or without its skull. It is
+reoriented, bias-corrected (N4) and affinely aligned to the embedded MNI template, skull-stripped with the
+atlas mask and put on the 3D model's grid; the model samples geodesic futures there, and every sampled
+deformation is carried back through the affine to warp the original voxels. A 1 mm scan gets 1 mm futures;
+outside the brain mask (plus --taper-mm) the scan is copied unchanged.
+
+Outputs in --output_dir, on the scan's grid with its header:
+  future.nii.gz      frames t = k/T on the 4th axis, frame 0 the scan (the sample nearest the mean)
+  detjac.nii.gz      Jacobian determinant of each frame (> 1 expansion, <= 0 folding)
+  band_low.nii.gz    mean - 2 std of the samples, per frame
+  band_high.nii.gz   mean + 2 std of the samples, per frame
+  brain_mask.nii.gz  the atlas brain mask on the scan
+  summary.json       instruction, covariates, transforms, folding, regional volume changes
+  model_space/       the same on the model's grid (MNI affine)
+
+Exit status: 0 written; 2 bad input (a scan that is not a 3D brain T1, an unreadable instruction, an
+existing --output_dir without --overwrite, a missing or 2D model); 1 other failure. Nothing is left
+half-written.
+"""
+
+
+def _add_generate(sub) -> None:
+    gen = sub.add_parser(
+        "generate",
+        help="futures of your own 3D T1 for an instruction, written on the scan's own grid",
+        description=GENERATE_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    gen.add_argument("scan", help="a 3D T1 NIfTI, as it comes off the scanner (any orientation, spacing, skull on/off)")
+    gen.add_argument("--instruction", required=True,
+                     help="who and how far ahead, e.g. '75-year-old man with AD, 4 years later' (text, never run)")
+    gen.add_argument("--output_dir", "--output-dir", dest="output_dir", required=True, help="folder to write")
+    gen.add_argument("--overwrite", action="store_true", help="replace a non-empty --output_dir")
+    gen.add_argument("--model-dir", default=None,
+                     help="folder with model.pt and model_autoencoder.pt (default: the 3D bundle's models/)")
+    gen.add_argument("--interval-years", type=_positive_float, default=None, help="interval (wins over the text)")
+    gen.add_argument("--age", type=_positive_float, default=None, help="age at the scan (wins over the text)")
+    gen.add_argument("--sex", choices=["F", "M"], default=None, help="sex (wins over the text)")
+    gen.add_argument("--diagnosis", choices=["CN", "MCI", "AD"], default=None, help="diagnosis (wins over the text)")
+    gen.add_argument("--num-samples", type=_positive_int, default=8, help="sampled futures; the band is their mean "
+                     "-/+ 2 std (default 8)")
+    gen.add_argument("--steps", type=_positive_int, default=25, help="denoising steps (default 25)")
+    gen.add_argument("--scheduler", choices=["ddim", "ddpm"], default="ddim", help="sampler (default ddim)")
+    gen.add_argument("--taper-mm", type=float, default=6.0,
+                     help="band outside the brain mask over which the deformation falls to zero (default 6 mm)")
+    gen.add_argument("--seed", type=int, default=0, help="seed of the sampling noise")
+    gen.add_argument("--threads", type=_positive_int, default=None, help="PyTorch CPU threads (default: all cores)")
+    gen.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="torch device")
+    gen.add_argument("--quiet", action="store_true", help="no progress lines or bars")
+
+
+def _run_generate(args) -> dict:
+    import logging
+
+    from monai_igg.engines.generate import generate
+
+    if not args.quiet:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cov = {"interval_years": args.interval_years, "age": args.age, "sex": args.sex, "diagnosis": args.diagnosis}
+    return generate(
+        args.scan, args.instruction, args.output_dir, model_dir=args.model_dir, covariates=cov,
+        num_samples=args.num_samples, num_inference_steps=args.steps, scheduler=args.scheduler,
+        taper_mm=args.taper_mm, seed=args.seed, overwrite=args.overwrite, device=args.device,
+        progress=not args.quiet,
+    )
 
 
 # The command line reads and writes its NIfTI files with nibabel, the library that MONAI's ``NibabelReader`` and
@@ -469,6 +546,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
             if summary["status"] == "folded":
                 return EXIT_FOLDED
+        elif args.command == "generate":
+            summary = _run_generate(args)
+            vent = summary["regions"]["ventricles"]
+            print(
+                f"generated {summary['model']['num_samples']} futures of {args.scan} over "
+                f"{summary['frame_times_years'][-1]:g} years: ventricles x{vent['volume_ratio_mean'][-1]:.3f} "
+                f"(band {vent['volume_ratio_band'][-1][0]:.3f}-{vent['volume_ratio_band'][-1][1]:.3f}), "
+                f"{summary['folding']['scan_grid_folded_voxels']} folded voxels; outputs in {args.output_dir}"
+            )
     except NonFiniteError as err:
         option = _OPTION_OF.get(err.parameter or "")
         value = getattr(args, err.parameter, None) if option else None
