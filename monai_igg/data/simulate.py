@@ -69,7 +69,7 @@ from .datalist import (
     write_datalist,
 )
 from .io import save_field, save_image
-from .template import ASSETS_DIR, load_template, ventricle_box
+from .template import ASSETS_DIR, BOX_CENTRES, brain_box, load_template, ventricle_box
 
 __all__ = [
     "DEFAULT_VENTRICLE_RATE_MM",
@@ -286,6 +286,7 @@ def simulate_brain_cohort(
     save_velocities: bool = True,
     overwrite: bool = False,
     field_of_view_mm: float | Sequence[float] | None = None,
+    box_centre: str = "ventricles",
 ) -> Path:
     """Simulate (or reuse) a longitudinal cohort with ground truth; see the module docstring.
 
@@ -319,9 +320,13 @@ def simulate_brain_cohort(
         fractions: subject-level (training, validation, test) split, stratified by diagnosis.
         save_velocities: also write the full geodesic per follow-up (large in 3D).
         overwrite: regenerate even if ``out_dir`` holds a complete cohort with the same parameters.
-        field_of_view_mm: simulate in a box of this extent (mm) centred on the ventricles instead of the whole
-            208 mm head (see :func:`~monai_igg.data.template.load_template`); the grid's voxels are then
-            ``field_of_view_mm / size`` mm.
+        field_of_view_mm: simulate in a box of this extent (mm) centred on the ventricles (or on the brain, see
+            ``box_centre``) instead of the whole 208 mm head (see :func:`~monai_igg.data.template.load_template`);
+            the grid's voxels are then ``field_of_view_mm / size`` mm.
+        box_centre: what the ``field_of_view_mm`` box is centred on: ``"ventricles"`` or ``"brain"`` (the
+            whole brain with background around it; the box may be larger than the shipped 208 mm grid, which
+            is padded with zeros; see :func:`~monai_igg.data.template.brain_box`). Recorded in the parameters
+            (and their hash) only when it is not ``"ventricles"``.
 
     Returns:
         path of ``datalist.json``.
@@ -414,9 +419,16 @@ def simulate_brain_cohort(
         "fractions": [float(f) for f in fractions],
         "save_velocities": save_velocities,
     }
+    if box_centre not in BOX_CENTRES:
+        raise ValueError(f"`box_centre` must be one of {BOX_CENTRES}, got {box_centre!r}.")
+    if box_centre != "ventricles" and field_of_view_mm is None:
+        raise ValueError(f"`box_centre` {box_centre!r} needs `field_of_view_mm` (the extent of the box).")
     if field_of_view_mm is not None:
         # checked before any work; only present when set, so older cohorts keep their hash
-        params["field_of_view_mm"] = list(ventricle_box(field_of_view_mm, spatial_dims)[1])
+        box = brain_box if box_centre == "brain" else ventricle_box
+        params["field_of_view_mm"] = list(box(field_of_view_mm, spatial_dims)[1])
+    if box_centre != "ventricles":
+        params["box_centre"] = box_centre
     phash = _params_hash(params)
     out = Path(out_dir)
     datalist = out / "datalist.json"
@@ -444,7 +456,7 @@ def _write_cohort(out: Path, params, phash, g, size, labels, probs, vent_rate, c
     dtype = torch.float64  # simulate in double precision, write float32
     tpl = load_template(
         spatial_dims, size, keys=("image", "mask", "ventricles", "gm"), dtype=dtype,
-        field_of_view_mm=params.get("field_of_view_mm"),
+        field_of_view_mm=params.get("field_of_view_mm"), box_centre=params.get("box_centre", "ventricles"),
     )
     affine = tpl["image"].affine.clone()
     voxel_mm = float(torch.linalg.norm(affine[:3, :3], dim=0)[:spatial_dims].mean())
