@@ -5,9 +5,9 @@
 large_files:
   - path: "models/model_autoencoder.pt"
     url: ""
-    hash_val: "6ac841057529d17a666474631791be95"
+    hash_val: "a46313ea66c8ceff3d2938fb5ccabfeb"
     hash_type: "md5"
   - path: "models/model.pt"
     url: ""
-    hash_val: "54a56bbfa98291fbed83c122d9f0e125"
+    hash_val: "f22879b5f4a02951a966c3fb39277760"
     hash_type: "md5"

@@ -39,7 +39,8 @@ import torch
 
 from .scan_input import Scan, ScanInputError, load_scan, prepare_scan
 
-__all__ = ["generate", "GenerateError", "resolve_instruction", "default_model_dir", "REGIONS"]
+__all__ = ["generate", "GenerateError", "resolve_instruction", "default_model_dir", "is_native_scan",
+           "read_instruction", "REGIONS"]
 
 logger = logging.getLogger("monai_igg.generate")
 
@@ -56,6 +57,47 @@ class GenerateError(ValueError):
 def default_model_dir() -> Path:
     """The 3D bundle's ``models/`` folder of a source checkout (``bundles/igg_brain_mri_3d/models``)."""
     return Path(__file__).resolve().parents[2] / "bundles" / "igg_brain_mri_3d" / "models"
+
+
+def is_native_scan(template: str | Path | None, image_shape) -> bool:
+    """Whether a bundle's ``--template`` is a scan on its own grid (to be preprocessed and written back there)
+    rather than a volume already on the model's grid.
+
+    Args:
+        template: the ``--template`` path, or None.
+        image_shape: the model's grid.
+
+    Returns:
+        True when ``template`` is a NIfTI file whose spatial shape is not ``image_shape``.
+    """
+    if template is None:
+        return False
+    path = Path(template)
+    if not path.is_file() or not path.name.endswith((".nii", ".nii.gz")):
+        return False
+    try:
+        shape = tuple(int(s) for s in nib.load(str(path)).shape)
+    except Exception:  # unreadable: generate's own checks name the problem
+        return True
+    while len(shape) > 3 and shape[-1] == 1:
+        shape = shape[:-1]
+    return shape != tuple(int(s) for s in image_shape)
+
+
+def read_instruction(instruction: str | None, instruction_file: str | Path | None = None) -> str | None:
+    """The instruction text: ``instruction_file``'s content when given (a path is never evaluated as code, where a
+    bundle override beginning with ``$`` is), else ``instruction``.
+
+    Raises:
+        GenerateError: an instruction file that does not exist or is not UTF-8 text.
+    """
+    if instruction_file is None:
+        return instruction
+    path = Path(instruction_file)
+    try:
+        return path.read_text(encoding="utf-8").strip()
+    except (OSError, UnicodeDecodeError) as e:
+        raise GenerateError(f"--instruction_file '{path}' cannot be read as UTF-8 text ({e}).") from e
 
 
 def resolve_instruction(instruction: str, covariates: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -163,11 +205,11 @@ def _commit(staging: Path, output_dir: Path) -> None:
         os.replace(staging, output_dir)
 
 
-def _regional_changes(detjac: torch.Tensor, shape: tuple, scale: float) -> dict:
+def _regional_changes(detjac: torch.Tensor, shape: tuple, scale: float, template_box: Mapping | None) -> dict:
     """Volume of each region at baseline (mL, on the scan) and its ratio per frame over the samples."""
     from monai_igg.data.template import load_template
 
-    maps = load_template(3, size=shape, keys=tuple(REGIONS.values()))
+    maps = load_template(3, size=shape, keys=tuple(REGIONS.values()), **dict(template_box or {}))
     voxel_mm3 = float(abs(np.linalg.det(maps[REGIONS["ventricles"]].affine.numpy()[:3, :3])))
     out = {}
     for name, key in REGIONS.items():
@@ -199,6 +241,7 @@ def generate(
     overwrite: bool = False,
     device: str | torch.device = "cpu",
     progress: bool = True,
+    template_box: Mapping[str, Any] | None = None,
 ) -> dict:
     """Sample futures of one raw T1 for one instruction and write them on the scan's own grid.
 
@@ -216,6 +259,8 @@ def generate(
         overwrite: replace a non-empty ``output_dir``.
         device: where the model runs.
         progress: progress bars.
+        template_box: how the model's grid was cut from the embedded template (:func:`~monai_igg.data.load_template`'s
+            ``field_of_view_mm``, ``box_centre``), as the model's training data were; None: the whole 208 mm cube.
 
     Returns:
         the ``summary.json`` content.
@@ -249,7 +294,8 @@ def generate(
     model_shape = tuple(int(s) for s in diff.image_shape)
     logger.info("scan %s: %s voxels of %s mm, %s", raw.path, "x".join(map(str, raw.data.shape)),
                 "x".join(f"{s:.2f}" for s in raw.spacing), "".join(nib.aff2axcodes(raw.affine)))
-    prepared = prepare_scan(raw, model_shape, random_seed=seed)
+    template_box = {k: v for k, v in dict(template_box or {}).items() if v is not None}
+    prepared = prepare_scan(raw, model_shape, random_seed=seed, template_box=template_box)
 
     t = time.perf_counter()
     enc = build_text_encoder(text_encoder, device=device)
@@ -267,7 +313,7 @@ def generate(
     medoid = int(((images[:, -1] - mean_last) ** 2).flatten(1).sum(1).argmin())
 
     t = time.perf_counter()
-    model_affine = load_template(3, size=model_shape, keys=("image",))["image"].affine.numpy()
+    model_affine = load_template(3, size=model_shape, keys=("image",), **template_box)["image"].affine.numpy()
     nmap = NativeSpaceMap(raw.data.shape, raw.affine, model_shape, model_affine, prepared.world_to_template,
                           prepared.brain_mask, taper_mm=taper_mm)
     frames = images.shape[1]
@@ -307,7 +353,7 @@ def generate(
         "model": {"dir": str(model_dir.resolve()), "grid": list(model_shape),
                   "voxel_mm": round(float(np.linalg.norm(model_affine[:3, 0])), 3), "frames": frames,
                   "sampler": scheduler, "num_inference_steps": num_inference_steps, "num_samples": num_samples,
-                  "image_scale": image_scale, "text_scale": text_scale, "seed": seed},
+                  "image_scale": image_scale, "text_scale": text_scale, "seed": seed, "template_box": template_box},
         "frame_times_years": [round(interval * k / (frames - 1), 4) for k in range(frames)],
         "future_sample": medoid,
         "preprocessing": prepared.steps,
@@ -318,7 +364,7 @@ def generate(
         "folding": {"model_space_fraction_per_sample": [round(float(f), 6) for f in res.folding_fraction],
                     "scan_grid_folded_voxels": native_folded,
                     "scan_grid_detjac_range": [round(float(detjac.min()), 4), round(float(detjac.max()), 4)]},
-        "regions": _regional_changes(res.detjac.float().cpu(), model_shape, scale),
+        "regions": _regional_changes(res.detjac.float().cpu(), model_shape, scale, template_box),
         "outputs": list(OUTPUT_FILES) + ["model_space/"],
     }
 

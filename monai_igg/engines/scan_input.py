@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -155,6 +156,7 @@ def prepare_scan(
     min_correlation: float = 0.6,
     scale_range: tuple[float, float] = (0.6, 1.6),
     random_seed: int = 0,
+    template_box: Mapping[str, Any] | None = None,
 ) -> PreparedScan:
     """Preprocess a scan for the 3D model (see the module docstring) and check that it is a brain T1.
 
@@ -167,6 +169,8 @@ def prepare_scan(
             the template T1 that counts as a brain T1.
         scale_range: the range of the affine's linear scale (cube root of its determinant) that counts as a head.
         random_seed: seed of the registration's metric sampling.
+        template_box: how the model's grid was cut from the template, :func:`~monai_igg.data.load_template`'s
+            ``field_of_view_mm`` (and ``box_centre``); None: the whole 208 mm cube.
 
     Returns:
         :class:`PreparedScan`.
@@ -224,7 +228,7 @@ def prepare_scan(
     _step(steps, "atlas brain mask on the scan grid", t, brain_voxels=int(brain_mask.sum()))
 
     t = time.perf_counter()
-    model = load_template(3, size=tuple(model_shape), keys=("image", "mask"))
+    model = load_template(3, size=tuple(model_shape), keys=("image", "mask"), **dict(template_box or {}))
     model_affine = model["image"].affine.numpy()
     model_voxel = float(np.linalg.norm(model_affine[:3, 0]))
     # anti-aliasing: a Gaussian that brings the working resolution to the model's

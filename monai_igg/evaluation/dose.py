@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -168,11 +169,23 @@ def evaluate_dose_response(
         gen = torch.Generator(device=device).manual_seed(seed + 1)
         if getattr(sampler.diffusion, "covariate_embedding", None) is None:
             c_cov = None
-        res_d = sampler.sample(
-            torch.stack(c_src), c_txt, c_cov, num_samples=dose_samples, generator=gen, **sample_kwargs
-        )
-        regions = torch.stack(c_reg)[res_d.template_index]
-        resp = region_expansion(res_d.detjac[:, -1], regions).reshape(len(cells), dose_samples).mean(1).cpu()
+        # cells are sampled a chunk at a time and reduced to their response at once: all cells' samples together
+        # (their velocities and flows) outgrow memory on 3D grids. A chunk holds a whole number of the sampler's
+        # batches, so the noise is drawn in the same order as in one call and the responses are the same.
+        bs = int(sample_kwargs.get("batch_size") or 32)
+        step = math.lcm(bs, int(dose_samples)) // int(dose_samples)
+        chunk = step * max(1, 64 // (step * int(dose_samples)))
+        parts = []
+        for i in range(0, len(cells), chunk):
+            res_d = sampler.sample(
+                torch.stack(c_src[i : i + chunk]), c_txt[i : i + chunk],
+                None if c_cov is None else c_cov[i : i + chunk], num_samples=dose_samples, generator=gen,
+                **sample_kwargs,
+            )
+            regions = torch.stack(c_reg[i : i + chunk])[res_d.template_index]
+            parts.append(region_expansion(res_d.detjac[:, -1], regions).cpu())
+            del res_d
+        resp = torch.cat(parts).reshape(len(cells), dose_samples).mean(1)
         for c, r in zip(cells, resp.tolist()):
             c["response"] = r
         truth = _counterfactual_truth(datalist, tmpl_items, cells, g_key, dose_covariate, dose_region, task)

@@ -166,11 +166,12 @@ class NativeSpaceMap:
         for start in range(0, self.moving.size, self.chunk):
             idx = self.moving[start : start + self.chunk]
             x = torch.from_numpy(self._scan_points(idx).astype(np.float32))
-            for f in range(displacement.shape[0]):
-                p = x + displacement[f, :, start : start + idx.size].T
-                grid = _normalised_grid(p, self.scan_shape).reshape(1, 1, 1, -1, 3)
-                val = F.grid_sample(src, grid, mode="bilinear", padding_mode="border", align_corners=True)
-                out[f, start : start + idx.size] = val.reshape(-1)
+            p = x[None] + displacement[:, :, start : start + idx.size].transpose(1, 2)  # (F, n, 3)
+            grid = _normalised_grid(p, self.scan_shape)[:, None, None]
+            # every frame samples the same scan: one call, the scan broadcast over the frames
+            val = F.grid_sample(src.expand(p.shape[0], -1, -1, -1, -1), grid, mode="bilinear", padding_mode="border",
+                                align_corners=True)
+            out[:, start : start + idx.size] = val.reshape(p.shape[0], -1)
         return out
 
     def warp(self, image: np.ndarray, displacement: torch.Tensor) -> np.ndarray:
