@@ -334,10 +334,15 @@ def test_bundles_share_one_structure():
                 out |= keys(v, prefix + k + "#")
         return out
 
+    # what only the 3D brain bundle does: a raw scan as --template, futures written on its own grid
+    own = {("igg_brain_mri_3d", "inference.json"): {"native_template", "native_generate", "instruction_file",
+                                                     "overwrite", "taper_mm"}}
     for name in ("train.json", "inference.json", "evaluate.json", "multi_gpu_train.json", "quick.json"):
         ref = keys(json.loads((BUNDLES_DIR / BUNDLES[0] / "configs" / name).read_text()))
         for b in BUNDLES[1:]:
-            assert keys(json.loads((BUNDLES_DIR / b / "configs" / name).read_text())) == ref, (b, name)
+            got = keys(json.loads((BUNDLES_DIR / b / "configs" / name).read_text()))
+            extra = own.get((b, name), set())
+            assert extra <= got and got - extra == ref, (b, name, sorted(got ^ ref))
 
 
 def test_multi_gpu_overlay_follows_the_model_zoo_pattern():

@@ -23,6 +23,7 @@ EXPECTED = [
     "03_sampling_instructions_detjac_confidence.ipynb",
     "04_3d_brain_volumes.ipynb",
     "05_your_own_longitudinal_mri.ipynb",
+    "06_your_own_t1_native_futures.ipynb",
 ]
 NOTEBOOKS = sorted(p.name for p in TUTORIALS.glob("*.ipynb"))
 MAX_BYTES = 600_000  # committed notebooks stay light enough to read on a code host
@@ -34,7 +35,7 @@ def _read(name: str) -> nbformat.NotebookNode:
     return nb
 
 
-def test_the_five_tutorials_are_there_and_listed_in_the_readme():
+def test_the_tutorials_are_there_and_listed_in_the_readme():
     assert NOTEBOOKS == EXPECTED
     readme = (TUTORIALS / "README.md").read_text()
     for name in EXPECTED:

@@ -165,6 +165,14 @@ def _load_models(model_dir: Path, device: torch.device):
     return ae, diff
 
 
+def _shown(path: Path) -> str:
+    """``path`` as a user reads it in a log line: relative to the working folder when it lies below it."""
+    try:
+        return os.path.relpath(path)
+    except ValueError:  # another drive (Windows)
+        return str(path)
+
+
 def _nifti(data: np.ndarray, affine: np.ndarray, header: Any = None) -> nib.Nifti1Image:
     """float32 NIfTI with ``header``'s geometry and codes kept (scaling reset: the values are float)."""
     hdr = header.copy() if header is not None else None
@@ -289,8 +297,8 @@ def generate(
     model_dir = Path(model_dir) if model_dir is not None else default_model_dir()
     t = time.perf_counter()
     ae, diff = _load_models(model_dir, device)
-    logger.info("loaded the 3D model from %s (%s grid): %.1f s", model_dir, "x".join(map(str, diff.image_shape)),
-                time.perf_counter() - t)
+    grid = "x".join(map(str, diff.image_shape))
+    logger.info("loaded the 3D model from %s (%s grid): %.1f s", _shown(model_dir), grid, time.perf_counter() - t)
     model_shape = tuple(int(s) for s in diff.image_shape)
     logger.info("scan %s: %s voxels of %s mm, %s", raw.path, "x".join(map(str, raw.data.shape)),
                 "x".join(f"{s:.2f}" for s in raw.spacing), "".join(nib.aff2axcodes(raw.affine)))
