@@ -39,7 +39,7 @@ import torch
 
 from .scan_input import Scan, ScanInputError, load_scan, prepare_scan
 
-__all__ = ["generate", "GenerateError", "resolve_instruction", "default_model_dir", "is_native_scan",
+__all__ = ["generate", "GenerateError", "ScanInputError", "resolve_instruction", "default_model_dir", "is_native_scan",
            "read_instruction", "REGIONS"]
 
 logger = logging.getLogger("monai_igg.generate")
@@ -282,6 +282,7 @@ def generate(
 
     from monai_igg.data.template import load_template
     from monai_igg.engines.inference import build_text_encoder
+    from monai_igg.engines.sample_results import RunningMoments
     from monai_igg.engines.sampler import IGGSampler
     from monai_igg.networks.schedulers import build_scheduler
     from monai_igg.transforms.native_space import NativeSpaceMap
@@ -325,21 +326,15 @@ def generate(
     nmap = NativeSpaceMap(raw.data.shape, raw.affine, model_shape, model_affine, prepared.world_to_template,
                           prepared.brain_mask, taper_mm=taper_mm)
     frames = images.shape[1]
-    count, mean, m2 = 0, None, None
+    moments = RunningMoments()  # the sampler's streaming mean / variance, over the samples' scan-grid frames
     future = None
     for s in tqdm(range(num_samples), desc="futures on the scan grid", total=num_samples, disable=not progress):
         x = nmap.warp_values(raw.data, nmap.carry(res.phi_inv[s, 1:].cpu()))  # (F-1, n)
-        count += 1
-        if mean is None:
-            mean, m2 = x.clone(), torch.zeros_like(x)
-        else:
-            delta = x - mean
-            mean += delta / count
-            m2 += delta * (x - mean)
+        moments.update(x[None])
         if s == medoid:
             future = x
-    assert mean is not None and m2 is not None and future is not None
-    std = (m2 / max(count - 1, 1)).sqrt()
+    assert moments.mean is not None and future is not None
+    mean, std = moments.mean.float(), moments.variance().sqrt().float()
 
     def dense(values: torch.Tensor) -> np.ndarray:
         return np.concatenate([raw.data[None].astype(np.float32), nmap.fill(raw.data, values)])
@@ -403,5 +398,3 @@ def generate(
     logger.info("wrote %s: %.1f s (%.1f s in all)", output_dir, time.perf_counter() - t, time.perf_counter() - start)
     return summary
 
-
-__all__ += ["ScanInputError"]

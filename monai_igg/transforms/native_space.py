@@ -29,6 +29,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from monai_igg.geodesic import jacobian_determinant
+
 __all__ = ["NativeSpaceMap", "voxel_map", "taper_weight"]
 
 
@@ -130,6 +132,12 @@ class NativeSpaceMap:
     def _scan_points(self, index: np.ndarray) -> np.ndarray:
         return np.stack(np.unravel_index(index, self.scan_shape), -1).astype(np.float64)
 
+    def _model_grid(self, index: np.ndarray, frames: int) -> torch.Tensor:
+        """``grid_sample`` grid ``(frames, 1, 1, n, 3)`` of the model points ``M x`` of scan voxels ``index``."""
+        x = self._scan_points(index)
+        y = torch.from_numpy((x @ self.matrix[:3, :3].T + self.matrix[:3, 3]).astype(np.float32))
+        return _normalised_grid(y, self.model_shape).reshape(1, 1, 1, -1, 3).expand(frames, -1, -1, -1, -1)
+
     def carry(self, displacement: torch.Tensor) -> torch.Tensor:
         """The tapered scan-grid displacement ``w(x) L^-1 u(M x)`` of a model-grid displacement ``u``.
 
@@ -146,11 +154,9 @@ class NativeSpaceMap:
         out = torch.empty((u.shape[0], 3, self.moving.size), dtype=torch.float32)
         for start in range(0, self.moving.size, self.chunk):
             idx = self.moving[start : start + self.chunk]
-            x = self._scan_points(idx)
-            y = torch.from_numpy((x @ self.matrix[:3, :3].T + self.matrix[:3, 3]).astype(np.float32))
-            grid = _normalised_grid(y, self.model_shape).reshape(1, 1, 1, -1, 3).expand(u.shape[0], -1, -1, -1, -1)
             # zeros outside the model box: no deformation where the model did not look
-            val = F.grid_sample(u, grid, mode="bilinear", padding_mode="zeros", align_corners=True)[:, :, 0, 0]
+            val = F.grid_sample(u, self._model_grid(idx, u.shape[0]), mode="bilinear", padding_mode="zeros",
+                                align_corners=True)[:, :, 0, 0]
             weight = self._w[start : start + idx.size]
             out[:, :, start : start + idx.size] = torch.einsum("ij,fjn->fin", lin, val) * weight
         return out
@@ -202,7 +208,9 @@ class NativeSpaceMap:
     def jacobian_determinant(self, displacement: torch.Tensor) -> np.ndarray:
         """DetJac of ``psi = id + d`` on the scan grid for carried forward displacements ``d``.
 
-        Central differences in scan voxels (one-sided at the faces); 1 where nothing moves.
+        :func:`monai_igg.geodesic.jacobian_determinant` (central differences in scan voxels) on the box of the moving
+        voxels, padded with a voxel of zero displacement so that its periodic differences never wrap; 1 where
+        nothing moves.
 
         Args:
             displacement: ``(F, 3, n)`` from :meth:`carry` of ``phi_t`` displacements.
@@ -217,14 +225,8 @@ class NativeSpaceMap:
         pts = np.unravel_index(self.moving, self.scan_shape)
         box = tuple(slice(max(0, int(p.min()) - 1), min(n, int(p.max()) + 2)) for p, n in zip(pts, self.scan_shape))
         for f in range(displacement.shape[0]):
-            dense = self.scatter(displacement[f : f + 1])[0][(slice(None), *box)]
-            grads = [torch.gradient(dense[c], dim=(0, 1, 2)) for c in range(3)]  # grads[c][a] = d u_c / d x_a
-            j = [[grads[c][a] + (1.0 if a == c else 0.0) for a in range(3)] for c in range(3)]
-            det = (
-                j[0][0] * (j[1][1] * j[2][2] - j[1][2] * j[2][1])
-                - j[0][1] * (j[1][0] * j[2][2] - j[1][2] * j[2][0])
-                + j[0][2] * (j[1][0] * j[2][1] - j[1][1] * j[2][0])
-            )
+            dense = self.scatter(displacement[f : f + 1])[(slice(None), slice(None), *box)]
+            det = jacobian_determinant(F.pad(dense, (1, 1, 1, 1, 1, 1)))[0, 0, 1:-1, 1:-1, 1:-1]
             out[(f, *box)] = det.numpy()
         return out
 
@@ -239,9 +241,6 @@ class NativeSpaceMap:
         out = torch.empty((f.shape[0], n), dtype=torch.float32)
         for start in range(0, n, self.chunk):
             idx = np.arange(start, min(n, start + self.chunk))
-            x = self._scan_points(idx)
-            y = torch.from_numpy((x @ self.matrix[:3, :3].T + self.matrix[:3, 3]).astype(np.float32))
-            grid = _normalised_grid(y, self.model_shape).reshape(1, 1, 1, -1, 3).expand(f.shape[0], -1, -1, -1, -1)
-            out[:, start : start + idx.size] = F.grid_sample(f, grid, mode="bilinear", padding_mode="zeros",
-                                                             align_corners=True)[:, 0, 0, 0]
+            out[:, start : start + idx.size] = F.grid_sample(f, self._model_grid(idx, f.shape[0]), mode="bilinear",
+                                                             padding_mode="zeros", align_corners=True)[:, 0, 0, 0]
         return out.reshape(f.shape[0], *self.scan_shape).numpy()
