@@ -29,8 +29,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from monai_igg.geodesic import jacobian_determinant
-
 __all__ = ["NativeSpaceMap", "voxel_map", "taper_weight"]
 
 
@@ -208,9 +206,9 @@ class NativeSpaceMap:
     def jacobian_determinant(self, displacement: torch.Tensor) -> np.ndarray:
         """DetJac of ``psi = id + d`` on the scan grid for carried forward displacements ``d``.
 
-        :func:`monai_igg.geodesic.jacobian_determinant` (central differences in scan voxels) on the box of the moving
-        voxels, padded with a voxel of zero displacement so that its periodic differences never wrap; 1 where
-        nothing moves.
+        Central differences in scan voxels (one-sided at the faces) on the box of the moving voxels; 1 where nothing
+        moves. (``monai_igg.geodesic.jacobian_determinant`` is periodic, and transforms sit below geodesic in the
+        package's layering, so the determinant is written here.)
 
         Args:
             displacement: ``(F, 3, n)`` from :meth:`carry` of ``phi_t`` displacements.
@@ -225,8 +223,14 @@ class NativeSpaceMap:
         pts = np.unravel_index(self.moving, self.scan_shape)
         box = tuple(slice(max(0, int(p.min()) - 1), min(n, int(p.max()) + 2)) for p, n in zip(pts, self.scan_shape))
         for f in range(displacement.shape[0]):
-            dense = self.scatter(displacement[f : f + 1])[(slice(None), slice(None), *box)]
-            det = jacobian_determinant(F.pad(dense, (1, 1, 1, 1, 1, 1)))[0, 0, 1:-1, 1:-1, 1:-1]
+            dense = self.scatter(displacement[f : f + 1])[0][(slice(None), *box)]
+            grads = [torch.gradient(dense[c], dim=(0, 1, 2)) for c in range(3)]  # grads[c][a] = d u_c / d x_a
+            j = [[grads[c][a] + (1.0 if a == c else 0.0) for a in range(3)] for c in range(3)]
+            det = (
+                j[0][0] * (j[1][1] * j[2][2] - j[1][2] * j[2][1])
+                - j[0][1] * (j[1][0] * j[2][2] - j[1][2] * j[2][0])
+                + j[0][2] * (j[1][0] * j[2][1] - j[1][1] * j[2][0])
+            )
             out[(f, *box)] = det.numpy()
         return out
 
