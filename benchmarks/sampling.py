@@ -1,21 +1,42 @@
-"""IGG sampling benchmark: DDIM (few steps) vs DDPM (all 500 steps) on a small trained model.
+"""IGG sampling benchmark: few-step samplers (DDIM, DPM-Solver++, PNDM) vs DDPM (all 500 steps) on a small
+trained model.
 
 1. Simulates (or reuses) the embedded 2D brain cohort (``monai_igg.data.simulate_brain_cohort``) and
    uses its subject-level training / validation / test splits.
 2. Trains (or reloads from ``--out``) a small NeurEPDiff autoencoder (stage 1) and a small latent
    geodesic diffusion model (stage 2, MiniLM text + covariate tokens, DDPM T = 500, cosine schedule),
    CPU-feasible sizes by default.
-3. On the held-out test pairs, draws the same number of samples per pair with a DDIM scheduler
-   (``--ddim-steps``, <= 50) and with the DDPM scheduler over all 500 steps, in the same process on
-   the same device, and prints the wall-time ratio and the SSIM of the last sampled frame against
-   the real follow-up for both (per-sample mean and mean-of-samples), their difference, and the
-   folded-voxel fraction.
+3. On the held-out test pairs, draws the same number of samples per pair with every few-step sampler of
+   ``--samplers`` at every step count of ``--steps`` (DDIM also at ``--ddim-steps``) and with the DDPM
+   scheduler over all 500 steps, in the same process on the same device (interleaved timing repeats, best
+   time kept), and prints per sampler and step count:
 
-The training pipeline (:func:`prepare`) is shared with ``benchmarks/igg_figures.py``.
+   - the network evaluations (NFE) per sample and the wall-time ratio DDPM-500 / sampler;
+   - the SSIM of the last sampled frame against the real follow-up (per-sample mean and mean-of-samples);
+   - the coverage of the band ``mean -/+ 2 std`` of the samples over the real follow-up, on the
+     template's foreground (``source > 0.05``);
+   - with ``--dose-samples > 0``, the dose response: Spearman rho of the ventricular expansion (mean
+     DetJac in the template's ventricles) against the requested interval, per diagnosis (CN, AD), over the
+     held-out templates x ``--intervals``;
+   - the differences of all of these against DDPM-500, ``ok`` when each is within ``--tolerance``;
+   - the folded-voxel fraction and the smallest DetJac.
+
+   With ``--noise-floor``, DDPM-500 is run a second time with another seed: its differences to the first
+   run are the Monte Carlo noise of the figures at this number of samples.
+
+Samplers: ``ddim`` (:class:`~monai_igg.networks.schedulers.StridedDDIMScheduler`, eta = 0), ``dpmsolver``
+(:class:`~monai_igg.networks.schedulers.DPMSolverMultistepScheduler`, DPM-Solver++(2M), log-SNR timesteps),
+``dpmsolver-strided`` (the same on DDIM's timesteps), ``sde-dpmsolver`` (SDE-DPM-Solver++(2M)) and ``pndm``
+(MONAI's ``PNDMScheduler``, F-PNDM: 12 Runge-Kutta evaluations before its linear multistep, so its NFE is
+``steps + 9`` and never below 13; it does not clip the predicted ``z_0`` and takes ``epsilon`` and
+``v_prediction`` models only).
+
+The training pipeline (:func:`prepare`) is shared with ``benchmarks/igg_figures.py``; the report's
+``time_ratio`` / ``ssim_difference`` keys are DDIM at ``--ddim-steps``, as that script reads them.
 
 Example::
 
-    python benchmarks/sampling.py --out /tmp/igg_bench --size 32 --threads 2
+    python benchmarks/sampling.py --out /tmp/igg_bench --size 32 --threads 2 --steps 5 8 10 20 --samples 8
 """
 
 from __future__ import annotations
@@ -28,6 +49,7 @@ from pathlib import Path
 
 import torch
 from monai.metrics import SSIMMetric
+from monai.networks.schedulers import PNDMScheduler
 from torch.utils.data import DataLoader
 
 from monai_igg.data.datalist import load_longitudinal_datalist
@@ -37,6 +59,7 @@ from monai_igg.data.simulate import simulate_brain_cohort
 from monai_igg.engines.sampler import IGGSampler
 from monai_igg.engines.stage1 import load_autoencoder, train_autoencoder
 from monai_igg.engines.stage2 import build_stage2_trainer, compute_latents, load_diffusion
+from monai_igg.evaluation import spearman  # scipy.stats.spearmanr; NaN for a constant input
 from monai_igg.geodesic import FluidMetric
 from monai_igg.networks.autoencoder import NeurEPDiffAutoencoder
 from monai_igg.networks.covariates import DEFAULT_COVARIATES
@@ -45,6 +68,8 @@ from monai_igg.networks.schedulers import build_scheduler
 from monai_igg.networks.text import MiniLMTextEncoder
 
 COVARIATE_KEYS = ("interval_years", "age", "sex", "diagnosis")
+FEW_STEP_SAMPLERS = ("ddim", "dpmsolver", "dpmsolver-strided", "sde-dpmsolver", "pndm")
+FOREGROUND = 0.05  # template intensity above which a pixel is scored for the band coverage
 
 
 def add_pipeline_args(p: argparse.ArgumentParser) -> None:
@@ -189,28 +214,113 @@ def run_sampler(sampler: IGGSampler, test: list[dict], num_samples: int, steps, 
     return time.perf_counter() - t0, res
 
 
+class GeneratorPNDMScheduler(PNDMScheduler):
+    """MONAI's ``PNDMScheduler`` with the ``generator`` argument that ``IGGSampler`` passes to ``step``
+    (unused: PNDM is deterministic)."""
+
+    def step(self, model_output: torch.Tensor, timestep: int, sample: torch.Tensor,
+             generator: torch.Generator | None = None):
+        return super().step(model_output, timestep, sample)
+
+
+def make_scheduler(name: str, net: LatentGeodesicDiffusion):
+    """The scheduler of one benchmark sampler name (``"ddpm"`` or one of :data:`FEW_STEP_SAMPLERS`)."""
+    t_train, schedule, prediction = net.num_train_timesteps, net.schedule, net.prediction_type
+    if name in ("ddpm", "ddim", "dpmsolver"):
+        return build_scheduler(name, t_train, schedule, prediction_type=prediction)
+    if name == "dpmsolver-strided":
+        return build_scheduler("dpmsolver", t_train, schedule, prediction_type=prediction, timestep_spacing="strided")
+    if name == "sde-dpmsolver":
+        return build_scheduler("dpmsolver", t_train, schedule, prediction_type=prediction, algorithm="sde-dpmsolver++")
+    if name == "pndm":
+        return GeneratorPNDMScheduler(num_train_timesteps=t_train, schedule=schedule, prediction_type=prediction)
+    raise ValueError(f"unknown sampler {name!r}; choose from ddpm, {', '.join(FEW_STEP_SAMPLERS)}.")
+
+
 def score(res, test: list[dict], num_samples: int, ssim: SSIMMetric) -> dict:
+    """SSIM of the last frame (per sample and of the mean of the samples), band coverage, folding."""
     targets = torch.stack([i["target"] for i in test]).to(res.images.device)
     last = res.images[:, -1]
     per_sample = ssim(last, targets[res.template_index]).reshape(-1)
-    mean_img = last.reshape(len(test), num_samples, *last.shape[1:]).mean(1)
+    grouped = last.reshape(len(test), num_samples, *last.shape[1:])
+    mean_img = grouped.mean(1)
     of_mean = ssim(mean_img, targets).reshape(-1)
-    return {"ssim_per_sample": float(per_sample.mean()), "ssim_of_mean": float(of_mean.mean()),
-            "folding_fraction": float(res.folding_fraction.mean()),
-            "detjac_min": float(res.detjac.min())}
+    out = {"ssim_per_sample": float(per_sample.mean()), "ssim_of_mean": float(of_mean.mean()),
+           "folding_fraction": float(res.folding_fraction.mean()),
+           "detjac_min": float(res.detjac.min())}
+    if num_samples >= 2:
+        # band mean -/+ 2 std of the samples, scored on the template's foreground (the background is 0 in
+        # every sample and in the truth, so it would be covered trivially)
+        fg = (torch.stack([i["source"] for i in test]).to(last.device).amax(1, keepdim=True) > FOREGROUND)
+        fg = fg.expand_as(targets)
+        inside = (targets - mean_img).abs() <= 2 * grouped.std(1)
+        out["coverage_2std"] = float(inside[fg].float().mean())
+    return out
+
+
+def dose_response(sampler: IGGSampler, test: list[dict], steps, num_samples: int, intervals, seed: int,
+                  image_scale: float, text_scale: float, device) -> dict:
+    """Spearman rho of the ventricular expansion against the requested interval, per diagnosis.
+
+    Every held-out subject's baseline is a template; each is asked for CN and AD at every interval of
+    ``intervals``, ``num_samples`` samples per cell; rho is pooled over templates, intervals and samples.
+    """
+    subjects: dict = {}
+    for item in test:
+        if "ventricles" in item:
+            subjects.setdefault(item["subject"], item)
+    items = list(subjects.values())
+    if not items:
+        return {}
+    cells, texts, covs = [], [], []
+    for ti, item in enumerate(items):
+        for dx in ("CN", "AD"):
+            for tau in intervals:
+                meta = {"age": item["age"], "sex": item["sex"], "diagnosis": dx, "interval_years": float(tau)}
+                cells.append((ti, dx, float(tau)))
+                texts.append(build_text(meta, task="brain"))
+                covs.append(meta)
+    templates = torch.stack([items[c[0]]["source"] for c in cells]).to(device)
+    res = sampler.sample(templates, texts, covs, num_samples=num_samples, image_scale=image_scale,
+                         text_scale=text_scale, num_inference_steps=steps,
+                         generator=torch.Generator(device=device).manual_seed(seed), batch_size=64)
+    vent = torch.stack([items[c[0]]["ventricles"] for c in cells]).to(device)[res.template_index].clamp_min(0)
+    expansion = ((res.detjac[:, -1] * vent).flatten(1).sum(1) / vent.flatten(1).sum(1).clamp_min(1e-8)).cpu()
+    cell_of = res.template_index.cpu()
+    out = {}
+    for dx in ("CN", "AD"):
+        rows = [i for i in range(len(expansion)) if cells[int(cell_of[i])][1] == dx]
+        out[f"rho_{dx}"] = spearman([cells[int(cell_of[i])][2] for i in rows], expansion[rows].tolist())
+    return out
+
+
+def _fmt(x, spec: str = "+.4f") -> str:
+    return "n/a" if x is None or not math.isfinite(x) else format(x, spec)
 
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_pipeline_args(p)
-    p.add_argument("--ddim-steps", type=int, default=50)
+    p.add_argument("--samplers", nargs="+", default=("ddim", "dpmsolver", "pndm"), choices=FEW_STEP_SAMPLERS,
+                   help="few-step samplers compared with DDPM-500")
+    p.add_argument("--steps", type=int, nargs="+", default=(5, 8, 10, 20),
+                   help="denoising steps of every few-step sampler (for pndm: + 9 evaluations)")
+    p.add_argument("--ddim-steps", type=int, default=50, help="DDIM steps of the time_ratio / ssim_difference keys")
     p.add_argument("--samples", type=int, default=4, help="samples per test pair")
     p.add_argument("--image-scale", type=float, default=1.0)
     p.add_argument("--text-scale", type=float, default=1.0)
     p.add_argument("--repeats", type=int, default=2, help="interleaved timing repeats (best time kept)")
+    p.add_argument("--dose-samples", type=int, default=2,
+                   help="samples per (template, diagnosis, interval) of the dose response (0: skip it)")
+    p.add_argument("--intervals", type=float, nargs="+", default=(0.5, 1.0, 1.5, 2.0, 2.5, 3.0),
+                   help="requested intervals (years) of the dose response")
+    p.add_argument("--tolerance", type=float, default=0.01, help="|difference to DDPM-500| marked ok")
+    p.add_argument("--noise-floor", action="store_true", help="also run DDPM-500 with another seed")
     args = p.parse_args(argv)
     if not 1 <= args.ddim_steps <= 50:
         raise ValueError(f"--ddim-steps must be in [1, 50], got {args.ddim_steps}.")
+    if any(not 1 <= n <= 500 for n in args.steps):
+        raise ValueError(f"--steps must be in [1, 500], got {args.steps}.")
     ctx = prepare(args)
     device, test, ae, net, te = ctx["device"], ctx["test"], ctx["ae"], ctx["net"], ctx["text_encoder"]
     ssim = ssim_fn(args.size)
@@ -218,37 +328,72 @@ def main(argv=None) -> dict:
     identity = float(ssim(torch.stack([i["source"] for i in test]), targets).mean())
     report: dict = {"args": vars(args), "device": str(device), "test_pairs": len(test),
                     "ssim_template_vs_target": identity}
+
+    # (label, sampler name, steps, seed); DDPM-500 first: every other row is compared with it
+    configs = [("ddpm-500", "ddpm", 500, args.seed)]
+    if args.noise_floor:
+        configs.append(("ddpm-500/seed+1", "ddpm", 500, args.seed + 1))
+    skipped = []
+    for name in dict.fromkeys(("ddim", *args.samplers)):
+        steps = sorted(set(args.steps) | ({args.ddim_steps} if name == "ddim" else set()))
+        for n in steps:
+            if name == "pndm" and (net.prediction_type == "sample" or n < 4):
+                skipped.append(f"pndm-{n}")  # F-PNDM: epsilon / v models, >= 4 steps for its Runge-Kutta start
+                continue
+            configs.append((f"{name}-{n}", name, n, args.seed))
+    if skipped:
+        print(f"skipped (not supported): {', '.join(skipped)}", flush=True)
+    samplers = {label: IGGSampler(ae, net, te, scheduler=make_scheduler(name, net), device=device, progress=False)
+                for label, name, _, _ in configs}
+    for label, _, steps, _ in configs:  # warm-up (allocator, text cache, lazy init)
+        run_sampler(samplers[label], test[:1], 1, steps, 123, args.image_scale, args.text_scale, device)
     rows: dict = {}
-    samplers = {
-        name: (IGGSampler(ae, net, te, scheduler=build_scheduler(name, 500, prediction_type=net.prediction_type),
-                          device=device, progress=False), steps)
-        for name, steps in (("ddim", args.ddim_steps), ("ddpm", 500))
-    }
-    for sampler, steps in samplers.values():  # warm-up (allocator, text cache, lazy init)
-        run_sampler(sampler, test[:1], 1, steps, 123, args.image_scale, args.text_scale, device)
     # interleaved repeats, best time of each: the CPU here is shared, single timings are noisy;
     # the same seed gives the same samples in every repeat
     for _ in range(args.repeats):
-        for name, (sampler, steps) in samplers.items():
-            seconds, res = run_sampler(sampler, test, args.samples, steps, args.seed, args.image_scale,
+        for label, name, steps, seed in configs:
+            sampler = samplers[label]
+            seconds, res = run_sampler(sampler, test, args.samples, steps, seed, args.image_scale,
                                        args.text_scale, device)
-            if name not in rows or seconds < rows[name]["seconds"]:
-                rows[name] = {"steps": steps, "seconds": seconds, **score(res, test, args.samples, ssim)}
-    ratio = rows["ddpm"]["seconds"] / rows["ddim"]["seconds"]
-    report.update(rows=rows, time_ratio=ratio,
-                  ssim_difference=rows["ddim"]["ssim_per_sample"] - rows["ddpm"]["ssim_per_sample"])
+            if label not in rows or seconds < rows[label]["seconds"]:
+                rows[label] = {"sampler": name, "steps": steps, "nfe": len(sampler.scheduler.timesteps),
+                               "seconds": seconds, **score(res, test, args.samples, ssim)}
+    if args.dose_samples > 0:
+        for label, _, steps, seed in configs:
+            rows[label].update(dose_response(samplers[label], test, steps, args.dose_samples, args.intervals,
+                                             seed, args.image_scale, args.text_scale, device))
+    ref = rows["ddpm-500"]
+    keys = ("ssim_per_sample", "ssim_of_mean", "coverage_2std", "rho_CN", "rho_AD")
+    for r in rows.values():
+        r["time_ratio"] = ref["seconds"] / r["seconds"]
+        r["difference"] = {k: r[k] - ref[k] for k in keys if k in r and k in ref}
+        r["within_tolerance"] = all(math.isfinite(d) and abs(d) <= args.tolerance for d in r["difference"].values())
+    ddim = rows[f"ddim-{args.ddim_steps}"]
+    report.update(rows=rows, time_ratio=ddim["time_ratio"],
+                  ssim_difference=ddim["ssim_per_sample"] - ref["ssim_per_sample"])
+
     n = len(test) * args.samples
     print(f"\nsampling {n} sequences ({len(test)} held-out pairs x {args.samples}) on {device}, "
-          f"guidance s_I={args.image_scale}, s_T={args.text_scale}:")
-    print(f"{'scheduler':>10s} | {'steps':>5s} | {'seconds':>8s} | {'SSIM/sample':>11s} | {'SSIM(mean)':>10s} | "
-          f"{'folding':>8s} | {'min DetJac':>10s}")
-    for name, r in rows.items():
-        print(f"{name:>10s} | {r['steps']:5d} | {r['seconds']:8.2f} | {r['ssim_per_sample']:11.4f} | "
-              f"{r['ssim_of_mean']:10.4f} | {r['folding_fraction']:8.5f} | {r['detjac_min']:10.4f}")
-    print(f"DDPM-500 / DDIM-{args.ddim_steps} time ratio: {ratio:.1f}x (UNet evaluations: "
+          f"guidance s_I={args.image_scale}, s_T={args.text_scale}; differences (d) against DDPM-500, "
+          f"ok: all within {args.tolerance:g}")
+    head = (f"{'sampler':>22s} | {'NFE':>4s} | {'seconds':>8s} | {'x DDPM':>6s} | {'SSIM/sample':>11s} | "
+            f"{'d':>7s} | {'SSIM(mean)':>10s} | {'d':>7s} | {'cover 2sd':>9s} | {'d':>7s} | {'rho CN':>6s} | "
+            f"{'d':>7s} | {'rho AD':>6s} | {'d':>7s} | {'folding':>8s} | {'min DetJac':>10s} | ok")
+    print(head)
+    print("-" * len(head))
+    for label, r in rows.items():
+        d = r["difference"]
+        print(f"{label:>22s} | {r['nfe']:4d} | {r['seconds']:8.2f} | {r['time_ratio']:6.1f} | "
+              f"{r['ssim_per_sample']:11.4f} | {_fmt(d.get('ssim_per_sample')):>7s} | {r['ssim_of_mean']:10.4f} | "
+              f"{_fmt(d.get('ssim_of_mean')):>7s} | {_fmt(r.get('coverage_2std'), '.4f'):>9s} | "
+              f"{_fmt(d.get('coverage_2std')):>7s} | {_fmt(r.get('rho_CN'), '.3f'):>6s} | "
+              f"{_fmt(d.get('rho_CN')):>7s} | {_fmt(r.get('rho_AD'), '.3f'):>6s} | {_fmt(d.get('rho_AD')):>7s} | "
+              f"{r['folding_fraction']:8.5f} | {r['detjac_min']:10.4f} | "
+              f"{'ok' if r['within_tolerance'] and label != 'ddpm-500' else ''}")
+    print(f"DDPM-500 / DDIM-{args.ddim_steps} time ratio: {ddim['time_ratio']:.1f}x (UNet evaluations: "
           f"{500 / args.ddim_steps:.0f}x); SSIM difference (DDIM - DDPM, per sample): "
           f"{report['ssim_difference']:+.4f}; SSIM of the template itself vs the target: {identity:.4f}")
-    if not math.isfinite(ratio):
+    if not all(math.isfinite(r["time_ratio"]) for r in rows.values()):
         raise RuntimeError("timing failed")
     (Path(args.out) / "sampling_report.json").write_text(json.dumps(report, indent=2, default=str))
     return report

@@ -5,25 +5,28 @@
     python -m monai_igg generate T1.nii.gz --instruction TEXT --output_dir DIR [--overwrite ...]
 
 ``register`` runs LDDMM by geodesic shooting (:func:`monai_igg.geodesic.register`) on two images
-defined on the same voxel grid (2D or 3D NIfTI) and writes, with the source's affine:
-``v0.nii.gz`` (initial velocity, vector components last, voxel units), ``warped.nii.gz``
-(source deformed to the target), ``detjac.nii.gz`` (Jacobian determinant of phi_1),
-``overview.png`` and ``summary.json``.
+defined on one voxel grid (2D or 3D NIfTI of the same shape and voxel spacing; a source and a target of
+different spacings are refused, naming both) and writes, with the source's affine: ``v0.nii.gz`` (initial
+velocity, vector components last, voxel units), ``warped.nii.gz`` (source deformed to the target),
+``detjac.nii.gz`` (Jacobian determinant of phi_1), ``overview.png`` and ``summary.json``. Trailing singleton
+axes are dropped (a slice stored as ``(X, Y, 1)`` is 2D), and a volume stored with a leading channel axis,
+``(1, X, Y, Z)``, is the 3D volume ``(X, Y, Z)``. Its help text is :data:`REGISTER_DESCRIPTION` (plain text;
+this docstring is not shown on the command line).
 
 Every output is written under a temporary name in ``--out`` and renamed into place once all of
 them are complete, so a failed run leaves no half-written file; outputs that would overwrite an
 input, or whose path is an existing directory, are refused before anything is written.
 ``summary.json`` records ``status`` (``"registered"`` or ``"folded"``), ``folded_fraction`` (voxels
 with DetJac <= 0; also under its older name ``folding_fraction``), ``folded_voxels`` and
-``detjac_min``.
+``detjac_min``. The progress bar counts optimiser iterations summed over the levels and fold retries,
+against ``--max-iter`` per level; its final count is the summary's ``iterations``.
 
 Defaults follow the image: for an ``N``-voxel side, ``f = max(1, N / 64)``, a kernel ``f`` times as long as the
 paper's on 64^2 (``alpha / gamma = 3 f^2``) whose prior weighs ``f^-2`` as much (velocities in voxels grow with
-``f``), the
-image's grid (``--levels`` adds a coarse-to-fine pyramid), only the Fourier modes of the unknown that the kernel
-passes, L-BFGS stopped on convergence, and ``T = ceil(max|v0| / courant)`` time steps (no step moves a particle
-more than ``courant`` voxels: 1.5 for ``rk4``, 2 for ``flash`` where a level is shot on its band, 0.5 for ``euler``
-and ``lagrangian``). A folded result is registered again with more steps and a smoother kernel
+``f``), the image's grid (``--levels`` adds a coarse-to-fine pyramid), only the Fourier modes of the unknown that
+the kernel passes, L-BFGS stopped on convergence, and ``T = ceil(max|v0| / courant)`` time steps (no step moves a
+particle more than ``courant`` voxels: 1.5 for ``rk4``, 2 for ``flash`` where a level is shot on its band, 0.5 for
+``euler`` and ``lagrangian``). A folded result is registered again with more steps and a smoother kernel
 (``--fold-retries``); if it still folds, the run ends with status 3, never as "registered".
 
 Exit status: 0 registered; 3 registered but folded (some DetJac <= 0: the map is not a
@@ -76,8 +79,62 @@ def _positive_int(text: str) -> int:
     return value
 
 
+# The help of `register`, plain text: argparse prints it as it is (``%(prog)s`` becomes the program name the user
+# typed, followed by "register"; a literal percent sign is written ``%%``).
+REGISTER_DESCRIPTION = """\
+LDDMM registration of two images by geodesic shooting; the outputs carry the source's header.
+
+  %(prog)s SOURCE.nii.gz TARGET.nii.gz --out DIR [--sigma 0.02 ...]
+  %(prog)s --demo --out DIR
+
+Inputs: two 2D or 3D NIfTI images on one voxel grid, the same shape and the same voxel spacing
+(resample one onto the other first; images of different spacings are refused). Trailing axes of
+one voxel are dropped, so a slice stored as (X, Y, 1) is 2D; a volume stored with a leading
+channel axis, (1, X, Y, Z), is the 3D volume (X, Y, Z). A target with another origin or
+orientation than the source is registered voxel to voxel, with a warning.
+
+Outputs in --out, with the source's affine:
+  v0.nii.gz       initial velocity, vector components last, in voxels
+  warped.nii.gz   the source deformed to the target
+  detjac.nii.gz   Jacobian determinant of phi_1 (> 1 expansion, <= 0 folding)
+  overview.png    middle slices of the inputs, the warped source and the DetJac
+  summary.json    status ("registered" or "folded"), folded_fraction (voxels with DetJac <= 0,
+                  also under its older name folding_fraction), folded_voxels, detjac_min,
+                  iterations, and the options used
+Every output is written under a temporary name and renamed into place once all of them are
+complete, so a failed run leaves no half-written file; outputs that would overwrite an input, or
+whose path is an existing directory, are refused before anything is written.
+
+Defaults follow the image: for an N-voxel side, f = max(1, N / 64), a kernel f times as long as
+the paper's on 64^2 (alpha / gamma = 3 f^2) whose prior weighs f^-2 as much (velocities in voxels
+grow with f), the image's grid (--levels adds a coarse-to-fine pyramid), only the Fourier modes of
+the unknown that the kernel passes, L-BFGS stopped on convergence, and T = ceil(max|v0| / courant)
+time steps (no step moves a particle more than courant voxels: 1.5 for rk4, 2 for flash where a
+level is shot on its band, 0.5 for euler and lagrangian). A folded result is registered again with
+more steps and a smoother kernel (--fold-retries); if it still folds, the run ends with status 3,
+never as "registered".
+
+Progress: the bar counts optimiser iterations, summed over the levels and fold retries, out of
+--max-iter per level (L-BFGS usually converges before); its final count is summary.json's
+"iterations". For L-BFGS, "rel. energy" is the energy over that of the unregistered pair. On a
+CPU the first iteration of a first run also compiles the kernels (numba), cached for later runs.
+
+Exit status: 0 registered; 3 registered but folded (some DetJac <= 0: the map is not a
+diffeomorphism; outputs are written and a warning names the options to change); 2 bad input or
+option (incl. a registration that diverged to NaN / Inf, with the option that caused it); 1 other
+runtime failure (I/O, out of memory). Errors are one line on stderr.
+"""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The ``python -m monai_igg`` parser (sub-command ``register``)."""
+    """The command-line parser, sub-commands ``register`` and ``generate``.
+
+    The program name is the one the user typed: ``monai-igg`` for the console script, ``python -m monai_igg``
+    otherwise; every help text is plain text.
+
+    Returns:
+        the ``argparse`` parser.
+    """
     # the program name is what the user typed: `monai-igg` (the console script) or `python -m monai_igg`
     invoked = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else ""
     prog = "python -m monai_igg" if invoked in ("", "__main__.py", "-c") else invoked
@@ -86,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     reg = sub.add_parser(
         "register",
         help="LDDMM registration of two NIfTI images by geodesic shooting",
-        description=__doc__.split("\n\n", 2)[2],
+        description=REGISTER_DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     reg.add_argument("source", nargs="?", help="source / template image (NIfTI, 2D or 3D)")
@@ -198,9 +255,10 @@ def _add_generate(sub) -> None:
     gen.add_argument("--sex", choices=["F", "M"], default=None, help="sex (wins over the text)")
     gen.add_argument("--diagnosis", choices=["CN", "MCI", "AD"], default=None, help="diagnosis (wins over the text)")
     gen.add_argument("--num-samples", type=_positive_int, default=8, help="sampled futures; the band is their mean "
-                     "-/+ 2 std (default 8)")
+                     "-/+ 2 std, or the calibrated width of the model's band_calibration.json (default 8)")
     gen.add_argument("--steps", type=_positive_int, default=25, help="denoising steps (default 25)")
-    gen.add_argument("--scheduler", choices=["ddim", "ddpm"], default="ddim", help="sampler (default ddim)")
+    gen.add_argument("--scheduler", choices=["ddim", "ddpm", "dpmsolver"], default="ddim",
+                     help="sampler: ddim (default), ddpm (all training steps) or dpmsolver (DPM-Solver++ 2M)")
     gen.add_argument("--taper-mm", type=float, default=6.0,
                      help="band outside the brain mask over which the deformation falls to zero (default 6 mm)")
     gen.add_argument("--seed", type=int, default=0, help="seed of the sampling noise")
@@ -233,7 +291,27 @@ def _run_generate(args) -> dict:
 # those of MONAI's reader and writer (tests/test_cli_register.py compares them).
 
 
-def _load_nifti(path: str, name: str):
+def _load_nifti(path: str, name: str, notes: list[str] | None = None):
+    """Read a 2D or 3D NIfTI image for ``register``.
+
+    Trailing singleton axes are dropped (a slice stored as ``(X, Y, 1)`` is 2D). A 4D array whose first axis has
+    one voxel, ``(1, X, Y, Z)``, is a channel-first volume (a PyTorch / MONAI array saved as it is, its affine the
+    volume's): it is read as the 3D volume ``(X, Y, Z)`` with the file's affine, never as a 2D image of ``Z``
+    channels.
+
+    Args:
+        path: the NIfTI file.
+        name: ``"source"`` or ``"target"``, for the messages.
+        notes: if given, a line is appended when the channel axis is dropped.
+
+    Returns:
+        ``(data, affine)``: the float32 array (intensities scaled by the header's slope and intercept) and the
+        float64 4 x 4 affine.
+
+    Raises:
+        FileNotFoundError: ``path`` is not a file.
+        ValueError: the file is not NIfTI, the image is not 2D or 3D, is empty or has NaN / Inf voxels.
+    """
     import nibabel as nib
 
     p = Path(path)
@@ -246,16 +324,73 @@ def _load_nifti(path: str, name: str):
         affine = np.asarray(img.affine, dtype=np.float64)
     except Exception as err:  # nibabel raises several types for truncated / corrupt files
         raise ValueError(f"{name} image {p} could not be read as NIfTI: {err}") from err
+    stored = tuple(data.shape)
     # 2D images are often stored as (X, Y, 1): drop trailing singleton axes, keep 2 or 3 dims.
     while data.ndim > 2 and data.shape[-1] == 1:
         data = data[..., 0]
+    if data.ndim == 4 and data.shape[0] == 1:
+        data = data[0]
+        if notes is not None:
+            notes.append(
+                f"{name} image {p} is stored as {stored}: read as the 3D volume {tuple(data.shape)} "
+                "(a leading channel axis), with the file's affine."
+            )
     if data.ndim not in (2, 3):
-        raise ValueError(f"{name} image {p} must be 2D or 3D, got shape {data.shape}.")
+        raise ValueError(
+            f"{name} image {p} must be 2D or 3D, got shape {stored}: register one volume (X, Y, Z) or slice "
+            "(X, Y) at a time."
+        )
     if data.size == 0:
         raise ValueError(f"{name} image {p} is empty, shape {data.shape}.")
     if not np.isfinite(data).all():
         raise ValueError(f"{name} image {p} contains {int((~np.isfinite(data)).sum())} NaN/Inf voxels.")
     return data, affine
+
+
+def _spacing(affine: np.ndarray, dims: int) -> np.ndarray:
+    """Voxel sizes of the first ``dims`` axes of a NIfTI affine (the lengths of its columns)."""
+    return np.sqrt((np.asarray(affine, dtype=np.float64)[:3, :dims] ** 2).sum(0))
+
+
+def _check_same_grid(source: str, src_affine: np.ndarray, target: str, tgt_affine: np.ndarray, dims: int) -> str:
+    """Refuse a source and a target of different voxel spacings; describe other differences of their affines.
+
+    ``register`` works voxel to voxel and writes the source's affine: a target of another spacing would be
+    registered as if its voxels had the source's size.
+
+    Args:
+        source: path of the source image, for the message.
+        src_affine: its affine.
+        target: path of the target image.
+        tgt_affine: its affine.
+        dims: spatial dimensions of the images (2 or 3).
+
+    Returns:
+        ``""`` when the affines agree, else a warning line (another origin or orientation).
+
+    Raises:
+        ValueError: the voxel spacings differ (by more than 0.1 %), naming both files and their spacings.
+    """
+    a, b = _spacing(src_affine, dims), _spacing(tgt_affine, dims)
+
+    def fmt(x: np.ndarray) -> str:
+        return "(" + ", ".join(f"{v:.4g}" for v in x) + ") mm"
+
+    if not np.allclose(a, b, rtol=1e-3, atol=1e-6):
+        raise ValueError(
+            f"source {source} has voxel spacing {fmt(a)} but target {target} has {fmt(b)}: registration "
+            "is voxel to voxel, so both images must be on one grid; resample the target onto the source's grid "
+            "first (e.g. SimpleITK.Resample or monai.transforms.ResampleToMatch)."
+        )
+    tol = 1e-3 * float(a.max())
+    same = np.allclose(src_affine[:3, :dims], tgt_affine[:3, :dims], rtol=0, atol=tol)
+    same = same and np.allclose(src_affine[:3, 3], tgt_affine[:3, 3], rtol=0, atol=10 * tol)
+    if same:
+        return ""
+    return (
+        f"target {target} has another origin or orientation than source {source} (the same voxel spacing): "
+        "the images were registered voxel to voxel and the outputs carry the source's affine."
+    )
 
 
 def _save_nifti(array: np.ndarray, affine: np.ndarray, path: Path) -> None:
@@ -380,6 +515,93 @@ def _write_all(writers: dict[Path, Callable[[Path], None]]) -> None:
             tmp.unlink(missing_ok=True)
 
 
+class _IterationBar:
+    """The progress bar of ``register``: optimiser iterations, summed over the levels and fold retries.
+
+    ``register`` runs one torch optimiser per pyramid level and per fold retry, and reports nothing while it
+    runs; the bar reads the optimisers through torch's global step hook while it is entered. Its total is
+    ``max_iter`` per level (one more ``max_iter`` for each fold retry that starts); an L-BFGS ``step`` runs several
+    iterations (its state's ``n_iter``), an Adam ``step`` one. L-BFGS stops on a convergence test made at the
+    start of a ``step``, which may leave the iterations of the last ``step`` uncounted in the result: a ``step`` is
+    counted when the next one of the same optimiser ends, and :meth:`finish` sets the count to the result's
+    ``sum(iterations)``, the ``iterations`` of ``summary.json``. The bar is drawn before the first, slow
+    iteration, with a note of what it does.
+
+    Args:
+        max_iter: iterations per level (the resolved ``--max-iter``).
+        levels: pyramid levels.
+        enabled: False: no bar and no hook.
+        compiles: the first iteration compiles (or loads) the CPU kernels; said in the bar until it ends.
+    """
+
+    def __init__(self, max_iter: int, levels: int, enabled: bool = True, compiles: bool = False):
+        from tqdm.auto import tqdm
+
+        self.max_iter, self.levels, self.enabled = int(max_iter), int(levels), bool(enabled)
+        self.bar = tqdm(total=self.max_iter * self.levels, desc="LDDMM", unit="it", disable=not enabled,
+                        dynamic_ncols=True)
+        first = "first iteration: compiling the CPU kernels on a first run" if compiles else "first iteration"
+        self.bar.set_postfix_str(first)
+        self._handle = None
+        self._current: torch.optim.Optimizer | None = None
+        self._runs = 0
+        self._seen = self._pending = 0
+        self._label = ""
+
+    def __enter__(self) -> _IterationBar:
+        if self.enabled:
+            from torch.optim.optimizer import register_optimizer_step_post_hook
+
+            self._handle = register_optimizer_step_post_hook(self._step)
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self._handle is not None:
+            self._handle.remove()
+            self._handle = None
+        self._current = None
+        if exc_type is not None:
+            self.bar.leave = False  # the error is the one line left on stderr
+        self.bar.close()
+
+    def _step(self, opt: torch.optim.Optimizer, args, kwargs) -> None:
+        if opt is not self._current:  # the next level or fold retry
+            self._current, self._seen, self._pending = opt, 0, 0
+            self._runs += 1
+            if self._runs > self.levels:
+                self.bar.total += self.max_iter
+            self._label = (
+                f"level {self._runs}/{self.levels}" if self._runs <= self.levels
+                else f"fold retry {self._runs - self.levels}"
+            )
+        postfix = self._label
+        if isinstance(opt, torch.optim.LBFGS):
+            state = next(iter(opt.state.values()), {})
+            n_iter = int(state.get("n_iter", 0))
+            done, (self._seen, self._pending) = self._pending, (n_iter, n_iter - self._seen)
+            loss = state.get("prev_loss")
+            if isinstance(loss, float) and math.isfinite(loss) and loss < 1e6:
+                postfix += f", rel. energy {loss:.3g}"
+        else:
+            done = 1
+        self.bar.set_postfix_str(postfix, refresh=False)
+        if done:
+            self.bar.update(done)
+        else:
+            self.bar.refresh()
+
+    def finish(self, iterations: int, converged: bool) -> None:
+        """Show the result's count of iterations (``summary.json``'s ``iterations``).
+
+        Args:
+            iterations: ``sum(result.iterations)``.
+            converged: whether the last level or retry converged.
+        """
+        self.bar.n = int(iterations)
+        self.bar.set_postfix_str(f"{self._label or 'done'}, {'converged' if converged else 'not converged'}",
+                                 refresh=True)
+
+
 def _run_register(args) -> dict:
     from monai_igg.geodesic import EnergyDriftWarning, FluidMetric, register
 
@@ -394,6 +616,7 @@ def _run_register(args) -> dict:
     out = Path(args.out)
     paths = dict(zip(names, _check_outputs(out, names, inputs)))
     device = _resolve_device(args.device)
+    input_notes: list[str] = []
     if args.demo:
         from monai_igg.data import demo_pair
 
@@ -403,13 +626,16 @@ def _run_register(args) -> dict:
         target = pair["target"].as_tensor()[0].numpy().astype(np.float32)
         true_v0 = pair["v0"].numpy()
     else:
-        source, affine = _load_nifti(args.source, "source")
-        target, _ = _load_nifti(args.target, "target")
+        source, affine = _load_nifti(args.source, "source", input_notes)
+        target, target_affine = _load_nifti(args.target, "target", input_notes)
         if source.shape != target.shape:
             raise ValueError(
                 f"source {args.source} has shape {source.shape} but target {args.target} has shape {target.shape}; "
                 "resample both onto one grid first (e.g. monai_igg.transforms affine alignment)."
             )
+        moved = _check_same_grid(args.source, affine, args.target, target_affine, source.ndim)
+        if moved:
+            input_notes.append(moved)
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / f".write_test.{uuid.uuid4().hex[:8]}"
@@ -435,7 +661,10 @@ def _run_register(args) -> dict:
         )
     if args.fold_retries < 0:
         raise ValueError(f"--fold-retries must be >= 0, got {args.fold_retries}")
-    with warnings.catch_warnings(record=True) as caught:
+    optimizer = args.optimizer or ("adam" if args.lr is not None else "lbfgs")
+    max_iter = args.max_iter or (100 if optimizer == "lbfgs" else 150)
+    bar = _IterationBar(max_iter, args.levels or 1, enabled=not args.quiet, compiles=device.type == "cpu")
+    with warnings.catch_warnings(record=True) as caught, bar:
         warnings.simplefilter("always", EnergyDriftWarning)
         res = register(
             src,
@@ -454,9 +683,10 @@ def _run_register(args) -> dict:
             max_steps=args.max_steps,
             fold_retries=args.fold_retries,
             fft_pad=args.fft_pad,
-            progress=not args.quiet,
+            progress=False,  # the bar above counts the iterations of every level
         )
-    notes = [f"folded result registered again: {r}" for r in res.retries]
+        bar.finish(sum(res.iterations), res.converged)
+    notes = input_notes + [f"folded result registered again: {r}" for r in res.retries]
     for w in caught:  # the diverged-integration warning becomes a summary entry; others go out as usual
         if issubclass(w.category, EnergyDriftWarning):
             notes.append(str(w.message))
@@ -498,7 +728,7 @@ def _run_register(args) -> dict:
         "num_steps": res.num_steps,
         "method": res.method,
         "fft_pad": args.fft_pad,
-        "optimizer": args.optimizer or ("adam" if args.lr is not None else "lbfgs"),
+        "optimizer": optimizer,
         "levels": len(res.iterations) - len(res.retries),
         "modes": list(res.modes),
         "iterations_per_level": res.iterations,

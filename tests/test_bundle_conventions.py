@@ -160,6 +160,75 @@ def test_shipped_weights_load_into_the_quick_config(bundle):
 
 
 # --------------------------------------------------------------------------------------------------
+# the zoo's own checks: verify_metadata offline, verify_net_in_out excluded like the zoo's diffusion bundles
+# --------------------------------------------------------------------------------------------------
+#: the command each README gives (run in the bundle folder); the schema ships in docs/, so nothing is downloaded
+VERIFY_METADATA = ("python -m monai.bundle verify_metadata --meta_file configs/metadata.json "
+                   "--filepath docs/meta_schema_20240725.json \\\n    --hash_val 76e1add273836515d0bbb3bc71962474")
+
+
+@pytest.mark.parametrize("bundle", BUNDLES)
+def test_verify_metadata_runs_offline_with_the_shipped_schema(bundle, monkeypatch):
+    import socket
+
+    from monai.bundle import verify_metadata
+
+    root = BUNDLES_DIR / bundle
+    schema = root / "docs" / "meta_schema_20240725.json"
+    # the copy the zoo's metadata names ("schema"), byte for byte the one tests/data documents
+    assert _meta(bundle)["schema"].endswith("/" + schema.name)
+    assert schema.read_bytes() == (ROOT / "tests" / "data" / schema.name).read_bytes()
+
+    def no_network(*args, **kwargs):
+        raise AssertionError("verify_metadata tried to reach the network")
+
+    monkeypatch.setattr(socket.socket, "connect", no_network)
+    monkeypatch.chdir(root)
+    before = schema.stat().st_mtime_ns
+    args = dict(a.split(" ", 1) for a in " ".join(VERIFY_METADATA.replace("\\\n", " ").split()).split(" --")[1:])
+    assert set(args) == {"meta_file", "filepath", "hash_val"}  # the hash proves the local copy is the zoo's file
+    verify_metadata(**args)
+    assert schema.stat().st_mtime_ns == before  # found, not downloaded again
+    assert VERIFY_METADATA in (root / "docs" / "README.md").read_text()
+
+
+@pytest.mark.parametrize("bundle", BUNDLES)
+def test_metadata_names_the_installed_monai(bundle):
+    import monai
+
+    assert _meta(bundle)["monai_version"] == monai.__version__, (
+        f"{bundle}: metadata.json says monai_version {_meta(bundle)['monai_version']}, MONAI {monai.__version__} is "
+        "installed; set the version the bundle is tested with"
+    )
+
+
+@pytest.mark.parametrize("bundle", BUNDLES)
+def test_verify_net_in_out_is_excluded_with_its_reason(bundle):
+    """verify_net_in_out feeds one ``image`` tensor to ``network_def``; IGG's diffusion network takes five inputs
+    (``x, timesteps, template, text, covariates``), so the check is excluded as the zoo excludes its diffusion
+    bundles (``exclude_verify_shape_list`` of its ``ci/bundle_custom_data.py``), and the README says why."""
+    assert "image" not in _meta(bundle)["network_data_format"]["inputs"]
+    text = (BUNDLES_DIR / bundle / "docs" / "README.md").read_text()
+    section = text[text.index("### Model Zoo checks"):]
+    assert "verify_net_in_out" in section and "exclude_verify_shape_list" in section
+    assert "test_data_formats_match_the_networks" in section  # what checks the data formats instead
+
+
+@pytest.mark.parametrize("bundle", BUNDLES)
+def test_inference_intensity_range_is_the_metadatas(bundle):
+    """The range the pre-flight check holds templates to is the one ``inference_data_format`` declares."""
+    parser = _parser(bundle, RUN_CONFIGS["inference"])
+    declared = _meta(bundle)["inference_data_format"]["inputs"]["image"]["value_range"]
+    assert [float(v) for v in parser.get_parsed_content("intensity_range")] == [float(v) for v in declared]
+    assert parser["intensity"] == "normalise" and parser["overwrite"] is False and parser["debug"] is False
+    init = parser["initialize"]
+    assert "install_error_hook" in init[0] and "check_config" in init[1]
+    # every input check runs before the weights are read
+    first_weights = next(i for i, x in enumerate(init) if "check_checkpoint_config" in x)
+    assert all(i < first_weights for i, x in enumerate(init) if "check_inference_inputs" in x or "check_output" in x)
+
+
+# --------------------------------------------------------------------------------------------------
 # *_data_format = the real forward of the networks built from the configs
 # --------------------------------------------------------------------------------------------------
 def _shape(entry: dict, batch: int) -> tuple:
@@ -235,8 +304,13 @@ def test_one_dataset_override_for_training_inference_and_evaluate(bundle, tmp_pa
     params = {run: json.dumps(p.get_parsed_content("simulation"), sort_keys=True) for run, p in sim.items()}
     assert len(set(params.values())) == 1
     train_raw = sim["train"]["dataset_dir"]
+    assert sim["evaluate"]["dataset_dir"].startswith(train_raw + " if "), sim["evaluate"]["dataset_dir"]
+    # inference reads only the templates of that cohort, simulated alone (the same files, see test_bundles.py)
+    templates = train_raw.replace("simulated_dataset_dir(@simulation_dir, task=@task,",
+                                  "simulated_templates_dir(@simulation_dir, task=@task, data_list_key=@data_list_key, "
+                                  "max_items=@max_items,")
+    assert sim["inference"]["dataset_dir"].startswith(templates + " if "), sim["inference"]["dataset_dir"]
     for run in ("inference", "evaluate"):
-        assert sim[run]["dataset_dir"].startswith(train_raw + " if "), sim[run]["dataset_dir"]
         assert sim[run]["datalist"] == sim["train"]["datalist"]
 
 

@@ -335,8 +335,7 @@ def test_bundles_share_one_structure():
         return out
 
     # what only the 3D brain bundle does: a raw scan as --template, futures written on its own grid
-    own = {("igg_brain_mri_3d", "inference.json"): {"native_template", "native_generate", "instruction_file",
-                                                     "overwrite", "taper_mm"}}
+    own = {("igg_brain_mri_3d", "inference.json"): {"native_template", "native_generate", "taper_mm"}}
     for name in ("train.json", "inference.json", "evaluate.json", "multi_gpu_train.json", "quick.json"):
         ref = keys(json.loads((BUNDLES_DIR / BUNDLES[0] / "configs" / name).read_text()))
         for b in BUNDLES[1:]:
@@ -605,6 +604,15 @@ def test_cli_training_inference_evaluate(trained_2d, tmp_path):
     assert all("ground_truth" in c for c in rep["dose_response"]["cells"])
     assert rep["dose_response"]["training_range"][0] <= rep["dose_response"]["training_range"][1]
     assert "IGG main-job summary" in log and "report.md" in log
+    # the band: calibrated on the validation split (its subjects, none of the test's), scored on the test pairs,
+    # and written beside the trained weights, where the next inference applies it
+    datalist = json.loads((Path(trained_2d["dataset_dir"]) / "datalist.json").read_text())
+    subjects = {k: {str(i["subject"]) for i in datalist[k]} for k in ("validation", "test")}
+    cal = json.loads((out / "models" / "band_calibration.json").read_text())
+    assert cal["split"] == "validation" and set(cal["subjects"]) <= subjects["validation"]
+    assert not set(cal["subjects"]) & subjects["test"]
+    assert rep["band"]["calibrated"]["calibrated"] and rep["band"]["calibration"]["subjects"] == cal["subjects"]
+    assert (out / "evaluation" / "band_reliability.png").stat().st_size > 0 and "band of the futures" in log
 
 
 @pytest.mark.slow
@@ -740,6 +748,74 @@ def test_3d_and_plant_end_to_end(bundle, tmp_path, shared_data):
     assert rep["image_shape"] == list(spatial)
     if bundle == "igg_plant":
         assert rep["dose_response"]["region"] == "foreground" and "all" in rep["dose_response"]["groups"]
+
+
+@pytest.mark.parametrize("spatial_dims, box", [(2, {}), (3, {"field_of_view_mm": 150.0, "box_centre": "brain"})])
+def test_inference_templates_are_the_whole_cohorts(spatial_dims, box, tmp_path):
+    """simulated_templates_dir simulates only the baselines that inference reads: the same files and entries as
+    the whole cohort's, for every split and a cut by max_items."""
+    from monai_igg.data import simulate_brain_cohort
+
+    params = dict(spatial_dims=spatial_dims, size=16, num_subjects=6, seed=3, num_steps=3, num_followups=[1, 2],
+                  save_velocities=False, fractions=[0.5, 0.25, 0.25], **box)
+    simulate_brain_cohort(tmp_path / "whole", **params)  # the reference: the same cohort, simulated whole
+    whole = json.loads((tmp_path / "whole" / "datalist.json").read_text())
+    for split, max_items in (("test", None), ("validation", 1), ("training", 3)):
+        folder = Path(glue.simulated_templates_dir(tmp_path / "cohort", task="brain", data_list_key=split,
+                                                   max_items=max_items, **params))
+        assert folder == tmp_path / "cohort_templates"
+        got = json.loads((folder / "datalist.json").read_text())[split]
+        want = whole[split][:max_items]
+        assert len(got) == len(want) > 0
+        for a, b in zip(want, got):
+            keys = ("subject", "session_source", "session_target", "age", "sex", "diagnosis", "interval_years")
+            assert {k: a[k] for k in keys} == {k: b[k] for k in keys}
+            x, y = nib.load(str(tmp_path / "whole" / a["source"])), nib.load(str(folder / b["source"]))
+            assert np.array_equal(x.get_fdata(), y.get_fdata()) and np.array_equal(x.affine, y.affine)
+            assert Path(b["target"]) == tmp_path / "cohort" / a["target"]  # the whole cohort's file, not simulated
+        subjects = {e["subject"] for e in got}
+        assert {p.name for p in folder.iterdir() if p.is_dir()} == subjects  # nothing else was simulated
+    assert not (tmp_path / "cohort").exists()
+    # reused while the parameters match: the file is not rewritten
+    stamp = (folder / "datalist.json").stat().st_mtime_ns
+    glue.simulated_templates_dir(tmp_path / "cohort", task="brain", data_list_key="training", max_items=3, **params)
+    assert (folder / "datalist.json").stat().st_mtime_ns == stamp
+    # a whole cohort already there (a training run's) is what inference reads
+    reused = glue.simulated_templates_dir(tmp_path / "whole", task="brain", max_items=1, **params)
+    assert reused == str(tmp_path / "whole")
+    with pytest.raises(ValueError, match="not arguments of simulate_brain_cohort"):
+        glue.simulated_templates_dir(tmp_path / "cohort", task="brain", num_subject=3)
+
+
+def test_sample_writer_replaces_earlier_outputs_only_when_asked(tmp_path):
+    """Outputs are staged beside the folder and renamed onto it at the end; summary.json is written atomically; a
+    failed run leaves the earlier outputs as they were."""
+    from monai_igg.engines.checks import BundleInputError
+    from monai_igg.engines.sample_writer import IGGSampleWriter, atomic_write_json
+
+    out = tmp_path / "inference"
+    atomic_write_json({"num_templates": 1, "items": [{"name": "000_old"}]}, out / "summary.json")
+    (out / "000_old").mkdir()
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []  # no temporary file stays
+    engine = type("E", (), {})()
+    with pytest.raises(BundleInputError, match="already holds the outputs of an earlier run"):
+        IGGSampleWriter(out)._reset(engine)
+    writer = IGGSampleWriter(out, overwrite="true", save_png="false")
+    assert writer.save_png is False and writer.overwrite is True
+    writer._reset(engine)
+    assert writer.folder != out and writer.folder.parent == out.parent
+    with pytest.raises(RuntimeError, match="boom"):
+        writer._discard(engine, RuntimeError("boom"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["inference"] and (out / "000_old").is_dir()
+    writer._reset(engine)
+    writer._write_summary(engine)
+    assert json.loads((out / "summary.json").read_text()) == {"num_templates": 0, "items": []}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["inference"] and not (out / "000_old").exists()
+    (out / "notes.txt").write_text("mine")  # a folder of other files is never replaced
+    with pytest.raises(ValueError, match="not the outputs of an earlier inference run"):
+        IGGSampleWriter(out, overwrite=True)._reset(engine)
+    with pytest.raises(BundleInputError, match="must be true or false"):
+        IGGSampleWriter(out, save_gif="no")
 
 
 def test_inference_inputs_parse_the_instruction_and_flags_win(tmp_path):

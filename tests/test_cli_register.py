@@ -1,6 +1,7 @@
 """`python -m monai_igg register`: real NIfTI in, NIfTI + PNG + JSON out, clear errors."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -164,3 +165,26 @@ def test_register_files_without_importing_monai(tmp_path):
     ours, theirs = warped.header, nib.load(tmp_path / "monai.nii.gz").header
     differ = [k for k in ours.keys() if not np.array_equal(ours[k], theirs[k], equal_nan=k.startswith("scl"))]
     assert differ == [] and np.allclose(warped.affine, affine)
+
+
+def test_register_progress_counts_the_summary_iterations(tmp_path, capsys):
+    """The bar is drawn before the first (slow) iteration, has a total (--max-iter per level) and ends at the
+    summary's ``iterations``."""
+    src, tgt = _pair((24, 24))
+    for name, x in (("s.nii.gz", src), ("t.nii.gz", tgt)):
+        nib.save(nib.Nifti1Image(x.astype(np.float32), np.eye(4)), tmp_path / name)
+    out = tmp_path / "out"
+    rc = main(["register", str(tmp_path / "s.nii.gz"), str(tmp_path / "t.nii.gz"), "--out", str(out),
+               "--levels", "2", "--max-iter", "8", "--fold-retries", "0", "--device", "cpu"])
+    assert rc == 0
+    err = capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    counts = [(int(n), int(total)) for n, total in re.findall(r"LDDMM:.*?(\d+)/(\d+) \[", err)]
+    assert counts and all(total == 2 * 8 for _, total in counts), err
+    assert counts[-1][0] == summary["iterations"] == sum(summary["iterations_per_level"])
+    assert [n for n, _ in counts] == sorted(n for n, _ in counts)  # never counts down
+    first = err.index("first iteration: compiling the CPU kernels")
+    assert first < err.index("level 1/2") < err.index("level 2/2")
+    assert re.search(r"0/16 \[[^\]]*first iteration", err)
+    assert "converged" in err.rsplit("LDDMM", 1)[-1]
+    assert "LDDMM L-BFGS" not in err  # the optimiser's own bar (evaluations, no total) is off

@@ -9,6 +9,7 @@ from PIL import Image
 from monai_igg.engines.sampler import IGGSampler, RunningMoments
 from monai_igg.engines.writers import save_confidence_png, save_gif, save_montage_png, save_samples_nifti
 from monai_igg.geodesic import FluidMetric, jacobian_determinant
+from monai_igg.metrics import BandCalibration
 from monai_igg.networks.autoencoder import NeurEPDiffAutoencoder
 from monai_igg.networks.covariates import DEFAULT_COVARIATES
 from monai_igg.networks.diffusion import LatentGeodesicDiffusion
@@ -124,8 +125,18 @@ def test_confidence_band_equals_statistics_of_the_samples(parts):
     assert torch.allclose(band.lower, band.mean - 2 * band.std) and torch.allclose(band.upper, band.mean + 2 * band.std)
     assert torch.allclose(band.detjac_mean, res.detjac.mean(0), atol=1e-6)
     assert band.std[0].abs().max() == 0 and band.std[-1].max() > 0  # frame 0 is always the template
+    assert band.half_width == 2.0 and not band.calibrated
     with pytest.raises(ValueError, match="one template"):
         sampler.confidence(blob(2), "grows", num_samples=2)
+    # with a validation calibration the band is mean -/+ its half-width at K = 5, the statistics unchanged
+    cal = BandCalibration(ks=(1.0, 2.0, 3.0), multipliers=(2.5, 6.0, 15.0), num_samples=5, floor=0.01)
+    calibrated = IGGSampler(ae, net, te, progress=False, calibration=cal).confidence(
+        blob(), "grows", num_samples=5, batch_size=3, generator=torch.Generator().manual_seed(7), **kw)
+    assert calibrated.calibrated and calibrated.half_width == pytest.approx(6.0) and calibrated.band_floor == 0.01
+    width = 6.0 * torch.sqrt(band.std**2 + 0.01**2)
+    assert torch.allclose(calibrated.std, band.std) and torch.allclose(calibrated.upper, band.mean + width)
+    with pytest.raises(TypeError, match="BandCalibration"):
+        IGGSampler(ae, net, te, calibration={"ks": [1, 2]})
 
 
 def test_writers(parts, tmp_path):

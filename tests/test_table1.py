@@ -55,6 +55,17 @@ def test_table1_end_to_end(tmp_path):
     # frame 0 is the template for every model: its per-frame SSIM against the truth is 1
     for row in d["models"].values():
         assert row["ssim_per_frame"][0] == pytest.approx(1.0, abs=1e-5)
+    # each band is calibrated on the validation split: its subjects are the validation subjects, none of the test
+    datalist = json.loads(next((tmp_path / "data" / "plant").rglob("datalist.json")).read_text())
+    split_subjects = {k: {str(i["subject"]) for i in datalist[k]} for k in ("validation", "test")}
+    for row in d["models"].values():
+        cal = row["band_calibration"]
+        assert cal["split"] == "validation" and cal["subjects"]
+        assert set(cal["subjects"]) <= split_subjects["validation"]
+        assert not set(cal["subjects"]) & split_subjects["test"]
+        assert row["band_coverage_calibrated"]["calibrated"] and 0 <= row["band_coverage_2sd_calibrated"] <= 1
+        assert row["diversity"]["pairwise_rms"] >= 0 and row["diversity_ratio"] is not None
+        assert row["dose_rho_CN"] is None and row["dose_rho_AD"] is None  # the plant cohort has no diagnoses
     assert d["models"]["IGG"]["folding_fraction"] is not None and d["models"]["VDM"]["folding_fraction"] is None
     assert d["models"]["IGG"]["template_ssim"] == d["models"]["VDM"]["template_ssim"]
     # the true sequences are deformations of the template: the persistent masks keep its topology

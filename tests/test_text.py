@@ -95,21 +95,40 @@ def test_precomputed_pt_npz_cache_and_null(tmp_path, monkeypatch):
         PrecomputedTextEncoder(tmp_path / "missing.pt")
 
 
-def test_minilm_offline_matches_sentence_transformers(no_network):
+def test_minilm_offline_pools_like_sentence_transformers(no_network):
     enc = MiniLMTextEncoder()
     texts = ["72-year-old female, mild cognitive impairment; follow-up after 3.1 years.",
              "", "Komatsuna plant growth over 24 hours."]
     out = enc.encode(texts)
+    assert enc.model_path == minilm_model_path()  # the wheel's copy, no download
     assert enc.embedding_dim == 384 and out.tokens.shape[-1] == 384
     assert out.is_null.tolist() == [False, True, False]
     assert torch.allclose(out.pooled[[0, 2]].norm(dim=1), torch.ones(2), atol=1e-5)
     assert out.pooled[1].abs().sum() == 0
-    # the same sentence embedding as the sentence-transformers pipeline shipped with the model
-    from sentence_transformers import SentenceTransformer
-
-    st = SentenceTransformer(str(minilm_model_path()), device="cpu")
-    ref = torch.as_tensor(st.encode([texts[0], texts[2]], normalize_embeddings=True))
-    assert torch.allclose(out.pooled[[0, 2]], ref, atol=1e-4)
+    # the sentence embedding of the model's sentence-transformers pipeline (Transformer -> mean Pooling ->
+    # Normalize), recomputed here: the masked mean of the last hidden states of a padded batch, by an explicit loop
+    # over the real tokens, then L2-normalised
+    real = [texts[0], texts[2]]
+    batch = enc.tokenizer(real, padding=True, truncation=True, max_length=enc.max_length, return_tensors="pt")
+    assert not batch["attention_mask"].all()  # the shorter text is padded
+    with torch.no_grad():
+        hidden = enc.model(**batch).last_hidden_state
+    for i, k in enumerate((0, 2)):
+        total, count = torch.zeros(hidden.shape[-1]), 0
+        for t in range(hidden.shape[1]):
+            if batch["attention_mask"][i, t]:
+                total, count = total + hidden[i, t], count + 1
+        mean = total / count
+        assert torch.allclose(out.pooled[k], mean / mean.norm(), atol=1e-5)
+        assert out.mask[k].sum() == count
+        # each text alone, unpadded: the plain mean of its tokens, and the same tokens
+        alone = enc.tokenizer([texts[k]], truncation=True, max_length=enc.max_length, return_tensors="pt")
+        with torch.no_grad():
+            own = enc.model(**alone).last_hidden_state[0]
+        assert own.shape[0] == count
+        assert torch.allclose(out.tokens[k, :count], own, atol=1e-4)
+        plain = own.mean(0)
+        assert torch.allclose(out.pooled[k], plain / plain.norm(), atol=1e-4)
     # cached: a second call does not run the model
     calls = []
     enc.model.register_forward_hook(lambda *a: calls.append(1))

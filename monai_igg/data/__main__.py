@@ -81,14 +81,16 @@ def build_parser() -> argparse.ArgumentParser:
     hours = _number(0.0, strict=True)
 
     p = sub.add_parser("simulate-brain", help="simulate a longitudinal brain cohort with ground-truth geodesics")
-    p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--spatial-dims", type=int, default=2, choices=(2, 3))
-    p.add_argument("--size", type=_int_at_least(8), default=64)
-    p.add_argument("--num-subjects", type=count, default=8)
-    p.add_argument("--seed", type=seed, default=0)
+    p.add_argument("--out", required=True, type=Path, help="folder of the cohort (images and datalist.json)")
+    p.add_argument("--spatial-dims", type=int, default=2, choices=(2, 3),
+                   help="2: axial slices, 3: volumes (default 2)")
+    p.add_argument("--size", type=_int_at_least(8), default=64, help="voxels per side (default 64)")
+    p.add_argument("--num-subjects", type=count, default=8, help="subjects to simulate (default 8)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
     p.add_argument("--num-steps", type=count, default=10, help="geodesic time steps T")
     p.add_argument("--method", default="rk4", choices=("euler", "rk4", "lagrangian"), help="EPDiff integrator")
-    p.add_argument("--num-followups", type=count, nargs=2, default=(1, 3), metavar=("MIN", "MAX"))
+    p.add_argument("--num-followups", type=count, nargs=2, default=(1, 3), metavar=("MIN", "MAX"),
+                   help="follow-up scans per subject, drawn between MIN and MAX (default 1 3)")
     p.add_argument("--noise-std", type=_number(0.0), default=0.01, help="Rician noise level (0: none)")
     p.add_argument("--no-velocities", action="store_true", help="do not write the full geodesics")
     p.add_argument(
@@ -99,21 +101,21 @@ def build_parser() -> argparse.ArgumentParser:
     _add_split(p, 0.1, 0.1)
 
     p = sub.add_parser("simulate-plants", help="procedural rosette growth in the Komatsuna layout")
-    p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--num-plants", type=count, default=3)
-    p.add_argument("--size", type=_int_at_least(16), default=128)
-    p.add_argument("--num-days", type=count, default=3)
-    p.add_argument("--steps-per-day", type=count, default=6)
-    p.add_argument("--hours-per-step", type=hours, default=4.0)
-    p.add_argument("--seed", type=seed, default=0)
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--out", required=True, type=Path, help="folder of the frames, datalist and ground truth")
+    p.add_argument("--num-plants", type=count, default=3, help="plants to grow (default 3)")
+    p.add_argument("--size", type=_int_at_least(16), default=128, help="pixels per side of a frame (default 128)")
+    p.add_argument("--num-days", type=count, default=3, help="days of growth (default 3)")
+    p.add_argument("--steps-per-day", type=count, default=6, help="frames per day (default 6)")
+    p.add_argument("--hours-per-step", type=hours, default=4.0, help="hours between frames (default 4)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
+    p.add_argument("--overwrite", action="store_true", help="regenerate even if a matching set exists")
     _add_split(p, 0.0, 0.0)
 
     p = sub.add_parser("oasis-datalist", help="baseline -> follow-up datalist from an OASIS-3-like sessions CSV")
-    p.add_argument("--csv", required=True, type=Path)
+    p.add_argument("--csv", required=True, type=Path, help="the sessions CSV (one row per scan)")
     p.add_argument("--root", required=True, type=Path, help="folder that relative image paths are relative to")
-    p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--seed", type=seed, default=0)
+    p.add_argument("--out", required=True, type=Path, help="the datalist JSON to write")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the subject split (default 0)")
     p.add_argument("--no-check-files", action="store_true", help="do not require the images to exist")
     p.add_argument("--diagnosis-labels", default="CN,MCI,AD", help="comma-separated vocabulary")
     p.add_argument("--encoding", default="utf-8-sig", help="text encoding of the CSV (e.g. latin-1)")
@@ -121,18 +123,30 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("komatsuna-datalist", help="(frame, later frame, hours) datalist from a Komatsuna folder")
     p.add_argument("--root", required=True, type=Path, help="folder holding multi_label/")
-    p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--pairing", default="first", choices=("first", "consecutive", "all"))
+    p.add_argument("--out", required=True, type=Path, help="the datalist JSON to write")
+    p.add_argument("--pairing", default="first", choices=("first", "consecutive", "all"),
+                   help="which later frames pair with a frame: the first frame with every later one, consecutive "
+                        "frames, or all ordered pairs (default first)")
     p.add_argument("--hours-per-day", type=hours, default=24.0, help="hours per CCC unit")
     p.add_argument("--hours-per-step", type=hours, default=4.0, help="hours per DD unit")
-    p.add_argument("--max-interval-hours", type=hours, default=None)
-    p.add_argument("--seed", type=seed, default=0)
+    p.add_argument("--max-interval-hours", type=hours, default=None,
+                   help="drop pairs further apart than this (default: keep all)")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the plant split (default 0)")
     _add_split(p, 0.0, 0.0)
 
-    p = sub.add_parser("export-template", help="write the embedded MNI template maps at a size as NIfTI")
-    p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--spatial-dims", type=int, default=2, choices=(2, 3))
-    p.add_argument("--size", type=_int_at_least(4), default=None)
+    p = sub.add_parser(
+        "export-template",
+        help="write the embedded MNI template maps at a size as NIfTI",
+        description="Write the embedded MNI ICBM152 2009a template and its maps (T1 image, brain mask, ventricles, "
+                    "grey matter, white matter, CSF) as template_<map>.nii.gz, with their MNI affine, and the "
+                    "template's licence as LICENSE_MNI.txt.",
+    )
+    p.add_argument("--out", required=True, type=Path, help="folder to write (created if missing)")
+    p.add_argument("--spatial-dims", type=int, default=2, choices=(2, 3),
+                   help="2: the axial slice through the lateral ventricles, 3: the volume (default 2)")
+    p.add_argument("--size", type=_int_at_least(4), default=None,
+                   help="voxels per side of the output grid (default: the shipped grid, 192 x 192 at 1 mm in 2D, "
+                        "104^3 at 2 mm in 3D)")
     return parser
 
 

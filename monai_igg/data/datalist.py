@@ -21,6 +21,10 @@ A brain entry::
      ...}                           # further keys pass through unchanged
 
 A plant entry needs ``source``, ``target``, ``subject`` and ``interval_hours``.
+Impossible values are refused with the file, entry and value named: an age or interval outside
+:data:`~monai_igg.networks.covariates.COVARIATE_BOUNDS` (a bool is not a number), a ``target`` that is its
+``source`` image over a non-zero interval, and, across the entries of one list, a subject with two sexes or a
+scan with two ages (:func:`check_subject_consistency`).
 Relative paths are relative to the datalist's folder (MONAI's convention). Empty ``validation`` /
 ``test`` lists are left out because ``load_decathlon_datalist`` cannot read an empty ``test`` list.
 """
@@ -40,6 +44,7 @@ from typing import Any, Callable
 import numpy as np
 from monai.config import PathLike
 
+from ..networks.covariates import check_covariate
 from .io import describe_entry
 
 __all__ = [
@@ -49,9 +54,11 @@ __all__ = [
     "BRAIN_REQUIRED_KEYS",
     "PLANT_REQUIRED_KEYS",
     "PATH_KEYS",
+    "AGE_TOLERANCE_YEARS",
     "normalise_sex",
     "normalise_diagnosis",
     "validate_entry",
+    "check_subject_consistency",
     "write_datalist",
     "load_longitudinal_datalist",
     "load_datalist_splits",
@@ -105,6 +112,8 @@ _REQUIRED = {"brain": BRAIN_REQUIRED_KEYS, "plant": PLANT_REQUIRED_KEYS}
 # Numeric codes are deliberately not accepted: their meaning differs between cohorts (ADNI: 1 = male,
 # 2 = female); map them explicitly before building the datalist.
 _SEX = {"m": "M", "male": "M", "man": "M", "f": "F", "female": "F", "woman": "F"}
+#: how far two ages of one scan may disagree: tables often store ages rounded (or cut) to whole years.
+AGE_TOLERANCE_YEARS = 1.0
 
 
 def normalise_sex(value: Any, where: str = "") -> str:
@@ -149,16 +158,6 @@ def normalise_diagnosis(
     if hit is None or hit not in labels:
         raise ValueError(f"{where}: unknown diagnosis {value!r}; allowed labels are {list(labels)}.")
     return hit
-
-
-def _finite_number(value: Any, key: str, where: str) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{where}: {key!r} must be a number, got {value!r}.") from None
-    if not math.isfinite(x):
-        raise ValueError(f"{where}: {key!r} must be finite, got {value!r}.")
-    return x
 
 
 def check_int(value: Any, name: str, minimum: int | None = None) -> int:
@@ -264,7 +263,9 @@ def validate_entry(
         a new dict.
 
     Raises:
-        ValueError: not a dict, missing required keys (all listed), a bad number, unknown sex or diagnosis.
+        ValueError: not a dict, missing required keys (all listed), a bad number (a bool, NaN / inf, an age or
+            interval outside :data:`~monai_igg.networks.covariates.COVARIATE_BOUNDS`), unknown sex or diagnosis,
+            or a ``target`` that is the ``source`` image over a non-zero interval.
         FileNotFoundError: a referenced file is missing; the message names the file and the entry.
     """
     if task not in _REQUIRED:
@@ -279,10 +280,7 @@ def validate_entry(
     out["subject"] = str(entry["subject"])
     for key in ("age", "interval_years", "interval_hours"):
         if key in out and out[key] is not None:
-            out[key] = _finite_number(out[key], key, where)
-    for key in ("interval_years", "interval_hours"):
-        if key in out and out[key] is not None and out[key] < 0:
-            raise ValueError(f"{where}: {key!r} must be >= 0, got {out[key]}.")
+            out[key] = check_covariate(key, out[key], f"{where}: ")
     if "sex" in out and out["sex"] is not None:
         out["sex"] = normalise_sex(out["sex"], where)
     for key in ("diagnosis", "target_diagnosis"):
@@ -301,7 +299,74 @@ def validate_entry(
                 f"{source}: {describe_entry(index, out['subject'], key)} refers to '{p}', which does not exist."
             )
         out[key] = str(p)
+    interval = next(((k, out[k]) for k in ("interval_years", "interval_hours") if out.get(k)), None)
+    if interval and out.get("source") is not None and _same_file(out["source"], out.get("target")):
+        # the model would learn that nothing changes over the interval: almost certainly a copy-paste slip
+        raise ValueError(
+            f"{where}: 'target' is the 'source' image itself ('{out['source']}') over {interval[0]!r} = "
+            f"{interval[1]:g}; a pair over a non-zero interval needs two scans."
+        )
     return out
+
+
+def _same_file(a: Any, b: Any) -> bool:
+    if a is None or b is None:
+        return False
+    if os.path.normpath(str(a)) == os.path.normpath(str(b)):
+        return True
+    try:  # two spellings of one file (a symlink, a hard link)
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_subject_consistency(entries: Sequence[Mapping[str, Any]], source: str = "datalist") -> None:
+    """Refuse entries of one subject that contradict each other.
+
+    A subject has one sex, and every scan has one age: the ``age`` of the entries that start from it and
+    ``age + interval_years`` of those that end at it must agree within :data:`AGE_TOLERANCE_YEARS` (entries are
+    related through the images they share, so ages that run backwards along a subject's scans are caught).
+
+    Args:
+        entries: normalised entries (see :func:`validate_entry`), with ``subject`` and, for the brain task,
+            ``sex``, ``age``, ``interval_years``; an entry's ``entry_index`` (else its position) names it.
+        source: name of the datalist (file) for messages.
+
+    Raises:
+        ValueError: a subject with two sexes, or a scan with two ages; the message names the subject, both
+            entries and both values.
+    """
+    sexes: dict[str, tuple[str, Any]] = {}
+    ages: dict[tuple[str, str], tuple[float, Any, str]] = {}
+    for i, e in enumerate(entries):
+        subject = str(e.get("subject"))
+        index = e.get("entry_index", i)
+        sex = e.get("sex")
+        if sex is not None:
+            seen = sexes.setdefault(subject, (sex, index))
+            if seen[0] != sex:
+                raise ValueError(
+                    f"{source}: subject {subject!r} has sex {seen[0]!r} in {describe_entry(seen[1])} but {sex!r} in "
+                    f"{describe_entry(index)}; one subject has one sex."
+                )
+        age, interval = e.get("age"), e.get("interval_years")
+        if age is None:
+            continue
+        times = [("source", float(age))]
+        if interval is not None:
+            times.append(("target", float(age) + float(interval)))
+        for key, t in times:
+            image = e.get(key)
+            if image is None:
+                continue
+            seen_age = ages.setdefault((subject, os.path.normpath(str(image))), (t, index, key))
+            if abs(seen_age[0] - t) > AGE_TOLERANCE_YEARS:
+                raise ValueError(
+                    f"{source}: subject {subject!r}: scan '{image}' is at age {seen_age[0]:g} as the "
+                    f"{seen_age[2]!r} of {describe_entry(seen_age[1])} but at age {t:g} as the {key!r} of "
+                    f"{describe_entry(index)} ('age' + 'interval_years' for a target); the ages run backwards or do "
+                    f"not match the intervals (tolerance {AGE_TOLERANCE_YEARS:g} year)."
+                )
 
 
 def _portable(value: Any, key: str, root: Path) -> Any:
@@ -561,6 +626,20 @@ def _unique_keys(pairs: list[tuple]) -> dict[str, Any]:
     return seen
 
 
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"), object_pairs_hook=_unique_keys)
+    except UnicodeDecodeError as e:
+        raise ValueError(
+            f"datalist '{path}' is not UTF-8 text (byte {e.start}: {e.reason}); a datalist must be UTF-8 encoded "
+            f"JSON: save it again as UTF-8."
+        ) from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"datalist '{path}' is not valid JSON: {e}") from e
+    except _DuplicateKey as e:
+        raise ValueError(f"datalist '{path}': {e}") from None
+
+
 def load_longitudinal_datalist(
     path: PathLike,
     data_list_key: str = "training",
@@ -589,19 +668,13 @@ def load_longitudinal_datalist(
     Raises:
         FileNotFoundError: the datalist or a referenced file does not exist.
         ValueError: invalid JSON (also: not UTF-8, a key repeated within one object), missing list key (the
-            available keys are listed), invalid entry.
+            available keys are listed), invalid entry, or entries of one subject that contradict each other
+            (see :func:`check_subject_consistency`).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"datalist '{path}' does not exist.")
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"), object_pairs_hook=_unique_keys)
-    except UnicodeDecodeError as e:
-        raise ValueError(f"datalist '{path}' is not UTF-8 text (byte {e.start}: {e.reason}).") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"datalist '{path}' is not valid JSON: {e}") from e
-    except _DuplicateKey as e:
-        raise ValueError(f"datalist '{path}': {e}") from None
+    doc = _read_json(path)
     if not isinstance(doc, dict):
         raise ValueError(f"datalist '{path}' must hold a JSON object, got {type(doc).__name__}.")
     if data_list_key not in doc:
@@ -614,6 +687,7 @@ def load_longitudinal_datalist(
     labels = tuple(diagnosis_labels or doc.get("diagnosis_labels") or DEFAULT_DIAGNOSES)
     base = Path(base_dir) if base_dir is not None else path.parent
     out = []
+    source = f"datalist '{path}' [{data_list_key}]"
     for i, e in enumerate(items):
         entry = validate_entry(
             e,
@@ -623,10 +697,11 @@ def load_longitudinal_datalist(
             diagnosis_labels=labels,
             diagnosis_aliases=diagnosis_aliases,
             check_files=check_files,
-            source=f"datalist '{path}' [{data_list_key}]",
+            source=source,
         )
         entry["entry_index"] = i
         out.append(entry)
+    check_subject_consistency(out, source)
     return out
 
 
@@ -648,16 +723,14 @@ def load_datalist_splits(
         ``{split: entries}`` for every name in ``splits``, in that order (``[]`` where the file has no such list).
 
     Raises:
-        ValueError: a bad file, or a file with none of ``splits`` (see :func:`load_longitudinal_datalist`).
+        ValueError: a bad file (also: not UTF-8), or a file with none of ``splits`` (see
+            :func:`load_longitudinal_datalist`).
         FileNotFoundError: a missing file, or (with ``check_files``) a missing image.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"datalist '{path}' does not exist.")
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise ValueError(f"datalist '{path}' is not valid JSON: {e}") from e
+    doc = _read_json(path)
     present = [s for s in splits if isinstance(doc, dict) and s in doc]
     if not present:
         # the single-split reader gives the precise message (not an object, no such list ...)

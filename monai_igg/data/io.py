@@ -105,14 +105,17 @@ def load_image(
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        DataLoadError: the file cannot be decoded (corrupt, truncated, not an image), or it holds
-            NaN / Inf voxels with ``nan_policy="error"``.
+        DataLoadError: the file cannot be decoded (corrupt, truncated, not an image), holds complex voxels,
+            or holds NaN / Inf voxels with ``nan_policy="error"``.
         ValueError: unknown ``nan_policy``.
+        TypeError: a complex ``dtype``.
     """
     from monai.transforms import LoadImage
 
     if nan_policy not in NAN_POLICIES:
         raise ValueError(f"`nan_policy` must be one of {NAN_POLICIES}, got {nan_policy!r}.")
+    if isinstance(dtype, torch.dtype) and dtype.is_complex:  # a complex result would skip the finite check
+        raise TypeError(f"`dtype` must be a real floating torch dtype, got {dtype!r}.")
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"image file '{path}' does not exist{_where(where)}.")
@@ -120,9 +123,14 @@ def load_image(
     try:
         img = loader(str(path))
         # nibabel reads lazily; touching the values makes a truncated stream fail here, not later
-        x = torch.as_tensor(img).to(dtype)
+        x = torch.as_tensor(img)
     except Exception as e:  # noqa: BLE001 - any decoder error becomes one clear message
         raise DataLoadError(f"cannot read image '{path}'{_where(where)}: {type(e).__name__}: {e}") from e
+    if x.is_complex():  # the cast to a real dtype would keep the real part only (with a mere warning)
+        raise DataLoadError(
+            f"image '{path}'{_where(where)} holds complex voxels ({x.dtype}); store its magnitude or real part."
+        )
+    x = x.to(dtype)
     x = _check_finite(x.as_tensor() if isinstance(x, MetaTensor) else x, path, where, nan_policy, nan_value)
     if isinstance(img, MetaTensor):
         out = MetaTensor(x, meta=dict(img.meta))  # the meta dict carries the affine
@@ -132,34 +140,57 @@ def load_image(
     return out
 
 
+def _refuse_complex(x: np.ndarray, name: str) -> None:
+    # NIfTI written and read here is real: a cast would drop the imaginary part, silently or with a mere warning
+    if np.iscomplexobj(x):
+        raise TypeError(f"`{name}` must be real, got complex dtype {x.dtype}; pass its magnitude or real part.")
+
+
 def save_image(
     image: torch.Tensor | np.ndarray,
     path: PathLike,
     affine: torch.Tensor | np.ndarray | None = None,
     dtype: Any = np.float32,
+    *,
+    channel_first: bool = True,
 ) -> Path:
     """Write a channel-first image ``(C, *S)`` (C == 1) or a plain ``(*S)`` array as NIfTI.
 
+    A 3-D array is ambiguous (a 2D image with channels, or a 3D volume); it is read channel-first, the MONAI
+    and monai-igg layout, unless ``channel_first=False``: ``(4, 8, 8)`` is 4 channels of 8 x 8 and raises, it
+    is never written as a 4 x 8 x 8 volume by guess.
+
     Args:
-        image: ``(1, *S)`` or ``(*S)``, S with 2 or 3 entries; a ``MetaTensor``'s affine is used when
-            ``affine`` is None.
+        image: ``(1, *S)`` (``channel_first=True``) or ``(*S)``, S with 2 or 3 entries; a 2-D array is always
+            ``(H, W)``. A ``MetaTensor``'s affine is used when ``affine`` is None.
         path: output file (``.nii`` or ``.nii.gz``); parent folders are created.
         affine: 4x4 voxel-to-world matrix (identity if None and ``image`` carries none).
         dtype: on-disk dtype.
+        channel_first: whether the leading axis of a 3-D or 4-D ``image`` is its channel axis (``C`` must be
+            1); ``False`` for a plain ``(*S)`` array, e.g. a volume ``(X, Y, Z)``.
 
     Returns:
         the path written.
 
     Raises:
         ValueError: wrong shape or more than one channel.
+        TypeError: a complex ``image``.
     """
     if affine is None and isinstance(image, MetaTensor):
         affine = image.affine
     arr = image.detach().cpu().numpy() if isinstance(image, torch.Tensor) else np.asarray(image)
-    if arr.ndim in (3, 4) and arr.shape[0] == 1:
+    _refuse_complex(arr, "image")
+    if channel_first and arr.ndim in (3, 4):
+        if arr.shape[0] != 1:
+            raise ValueError(
+                f"`image` must have one channel, got shape {arr.shape}: a channel-first (C, *S) image with "
+                f"C = {arr.shape[0]}; write one channel at a time, or pass channel_first=False for a plain "
+                f"{arr.ndim}-D (*S) array."
+            )
         arr = arr[0]
     if arr.ndim not in (2, 3):
-        raise ValueError(f"`image` must be (1, *S) or (*S) with 2 or 3 spatial dims, got {tuple(image.shape)}.")
+        layout = "(1, *S) or (H, W)" if channel_first else "(*S)"
+        raise ValueError(f"`image` must be {layout} with 2 or 3 spatial dims, got shape {arr.shape}.")
     aff = np.eye(4) if affine is None else np.asarray(torch.as_tensor(affine, dtype=torch.float64))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -191,8 +222,10 @@ def save_field(
 
     Raises:
         ValueError: if ``field`` is not one of the two layouts.
+        TypeError: a complex ``field``.
     """
     arr = field.detach().cpu().numpy() if isinstance(field, torch.Tensor) else np.asarray(field)
+    _refuse_complex(arr, "field")
     if geodesic is None:
         geodesic = arr.ndim == 5 or (arr.ndim == 4 and arr.shape[1] == 2)
     if not geodesic:
@@ -234,15 +267,22 @@ def load_field(
 
     Raises:
         FileNotFoundError: missing file.
-        DataLoadError: unreadable file, wrong layout, or non-finite values.
+        DataLoadError: unreadable file, wrong layout, complex or non-finite values.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"field file '{path}' does not exist{_where(where)}.")
     try:
         img = nib.load(str(path))
+        if np.issubdtype(img.get_data_dtype(), np.complexfloating):
+            # checked before the read: the float32 cast keeps the real part only (with a mere warning)
+            raise DataLoadError(
+                f"field '{path}'{_where(where)} holds complex values ({img.get_data_dtype()}); fields are real."
+            )
         data = np.asarray(img.dataobj, dtype=np.float32)
         descrip = bytes(img.header["descrip"]).split(b"\x00")[0].decode(errors="replace")
+    except DataLoadError:
+        raise
     except Exception as e:  # noqa: BLE001
         raise DataLoadError(f"cannot read field '{path}'{_where(where)}: {type(e).__name__}: {e}") from e
     if data.ndim != 5:

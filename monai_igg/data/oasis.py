@@ -34,6 +34,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -41,7 +42,9 @@ from typing import Any
 
 from monai.config import PathLike
 
+from ..networks.covariates import COVARIATE_BOUNDS, check_covariate
 from .datalist import (
+    AGE_TOLERANCE_YEARS,
     DEFAULT_DIAGNOSES,
     check_int,
     check_split_fractions,
@@ -159,16 +162,48 @@ def _read_table(csv_path: Path, encoding: str) -> tuple:
     return header, rows
 
 
-def _finite(value: str, where: str, column: str, minimum: float | None = None) -> float:
+def _finite(
+    value: str, where: str, column: str, minimum: float | None = None, maximum: float | None = None, unit: str = ""
+) -> float:
     try:
         x = float(value)
     except ValueError:
         x = None
     if x is None or not math.isfinite(x):
         raise ValueError(f"{where}, column {column!r}: must be a finite number, got {value!r}.")
-    if minimum is not None and x < minimum:
-        raise ValueError(f"{where}, column {column!r}: must be >= {minimum:g}, got {value!r}.")
+    if (minimum is not None and x < minimum) or (maximum is not None and x > maximum):
+        bounds = [f">= {minimum:g}"] * (minimum is not None) + [f"<= {maximum:g}"] * (maximum is not None)
+        raise ValueError(
+            f"{where}, column {column!r}: must be {' and '.join(bounds)}{' ' + unit if unit else ''}, got {value!r}."
+        )
     return x
+
+
+def _check_subjects(rows: Sequence[Mapping[str, Any]], csv_path: Path) -> None:
+    """One sex per subject, and no session younger than the subject's baseline (within ``AGE_TOLERANCE_YEARS``)."""
+    by_subject: dict[str, list[Mapping[str, Any]]] = {}
+    for r in rows:
+        by_subject.setdefault(str(r["subject"]), []).append(r)
+    for subject, sessions in by_subject.items():
+        first = sessions[0]
+        other = next((r for r in sessions if r["sex"] != first["sex"]), None)
+        if other is not None:
+            raise ValueError(
+                f"'{csv_path}' lines {first['line']} and {other['line']}: subject {subject!r} has sex {first['sex']!r} "
+                f"in session {first['session']!r} but {other['sex']!r} in session {other['session']!r}; one subject "
+                f"has one sex."
+            )
+        sessions = sorted(sessions, key=lambda r: (r["days"], str(r["session"])))
+        base = sessions[0]
+        for r in sessions[1:]:
+            # only backwards: some tables repeat the age at entry on every session, which is not an error
+            if r["days"] > base["days"] and r["age"] < base["age"] - AGE_TOLERANCE_YEARS:
+                raise ValueError(
+                    f"'{csv_path}' lines {base['line']} and {r['line']}: subject {subject!r} is {base['age']:g} at "
+                    f"session {base['session']!r} (day {base['days']:g}) but {r['age']:g} at the later session "
+                    f"{r['session']!r} (day {r['days']:g}); the ages run backwards (tolerance "
+                    f"{AGE_TOLERANCE_YEARS:g} year)."
+                )
 
 
 def read_sessions_csv(
@@ -199,8 +234,9 @@ def read_sessions_csv(
         ValueError: the file is not text in ``encoding``, is empty or malformed, repeats a column name,
             has two columns for one role, lacks required columns (all listed, with accepted spellings), a
             row has the wrong number of fields, repeats a (subject, session), or holds a bad value (empty,
-            not a finite number, an age < 0, unknown sex or diagnosis). The message names the file, the
-            line and the column.
+            not a finite number, an age outside [0, 130] years (``COVARIATE_BOUNDS``), unknown sex or
+            diagnosis). The message names the file, the line and the column. Also: a subject with two sexes,
+            or a later session younger than the subject's baseline (naming both lines).
     """
     csv_path = Path(csv_path)
     if not csv_path.is_file():
@@ -250,13 +286,16 @@ def read_sessions_csv(
             days = _finite(get("days"), where, cols["days"])
         else:
             days = float(_LABEL_DAYS.search(session).group(1))
+        lo, hi, unit = COVARIATE_BOUNDS["age"]
         if "age" in cols:
-            age = _finite(get("age"), where, cols["age"], minimum=0.0)
+            age = _finite(get("age"), where, cols["age"], minimum=lo, maximum=hi, unit=unit)
         else:
-            age = _finite(get("age_at_entry"), where, cols["age_at_entry"], minimum=0.0) + days / DAYS_PER_YEAR
-            if age < 0:
+            age = _finite(get("age_at_entry"), where, cols["age_at_entry"], minimum=lo, maximum=hi, unit=unit)
+            age += days / DAYS_PER_YEAR
+            if not lo <= age <= hi:
                 raise ValueError(
-                    f"{where}, column {cols['age_at_entry']!r}: the age at the visit ({age:g}) is negative."
+                    f"{where}, column {cols['age_at_entry']!r}: the age at the visit ({age:g} = age at entry + "
+                    f"{days:g} days) must be >= {lo:g} and <= {hi:g} {unit}."
                 )
         sex_raw = get("sex")
         if sex_map and sex_raw in sex_map:
@@ -275,6 +314,7 @@ def read_sessions_csv(
                 "line": line,
             }
         )
+    _check_subjects(rows, csv_path)
     return rows
 
 
@@ -287,6 +327,10 @@ def pair_sessions(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     Returns:
         entries ``{source, target, subject, session_source, session_target, age, sex, diagnosis,
         target_diagnosis, interval_days, interval_years}``, ordered by subject then interval.
+
+    Raises:
+        ValueError: a follow-up whose image is the baseline's own, or an interval longer than
+            :data:`~monai_igg.networks.covariates.MAX_INTERVAL_YEARS`.
     """
     by_subject: dict[str, list[Mapping[str, Any]]] = {}
     for r in rows:
@@ -299,6 +343,15 @@ def pair_sessions(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
             delta = fu["days"] - base["days"]
             if delta <= 0:
                 continue
+            where = f"subject {subject!r}, sessions {base['session']!r} -> {fu['session']!r}"
+            if "line" in base and "line" in fu:
+                where = f"lines {base['line']} and {fu['line']} ({where})"
+            if os.path.normpath(str(fu["image"])) == os.path.normpath(str(base["image"])):
+                raise ValueError(
+                    f"{where}: both sessions refer to image '{base['image']}'; a pair over {delta:g} days needs two "
+                    f"scans."
+                )
+            check_covariate("interval_years", float(delta) / DAYS_PER_YEAR, f"{where}: ")
             entries.append(
                 {
                     "source": base["image"],

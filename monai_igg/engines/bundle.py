@@ -2,7 +2,9 @@
 cannot express directly, for the training run ids.
 
 - **data**: :func:`simulated_dataset_dir` generates the embedded simulated cohort (brain or plant) on demand
-  into a cache folder and returns it; :func:`split_dataset` builds a
+  into a cache folder and returns it; :func:`simulated_templates_dir` simulates only the templates that an
+  inference run takes from it (the baselines of a few subjects, identical to the whole cohort's);
+  :func:`split_dataset` builds a
   :class:`~monai_igg.data.LongitudinalDataset` of one split (``None`` for an absent split);
 - **training**: the configs build the trainers with :func:`monai_igg.engines.stage1.build_stage1_trainer` and
   :func:`monai_igg.engines.stage2.build_stage2_trainer` directly; here are :func:`latent_dataset` (stage 2's
@@ -18,9 +20,13 @@ evaluators and the report are :mod:`monai_igg.evaluation`'s (which builds on the
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
-from collections.abc import Sequence
+import os
+import shutil
+import uuid
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -45,10 +51,12 @@ from monai_igg.engines.inference import (  # noqa: F401
     build_text_encoder,
     inference_items,
     list_collate,
+    log_step,
 )
 
 __all__ = [
     "simulated_dataset_dir",
+    "simulated_templates_dir",
     "split_dataset",
     "latent_dataset",
     "FollowTracking",
@@ -82,8 +90,178 @@ def simulated_dataset_dir(cache_dir: PathLike, task: str = "brain", **params: An
     if task not in ("brain", "plant"):
         raise ValueError(f"task must be 'brain' or 'plant', got {task!r}.")
     fn = simulate_brain_cohort if task == "brain" else simulate_plant_growth
-    rank_zero_first(fn, cache_dir, **params)
+    # the first run simulates every subject (minutes for a large cohort); later runs find it in milliseconds
+    with log_step(f"the simulated {task} cohort in {cache_dir} (generated on first use, then reused)", log=logger):
+        rank_zero_first(fn, cache_dir, **params)
     return str(cache_dir)
+
+
+_TEMPLATES_FORMAT = "monai_igg.engines.bundle.simulated_templates_dir/1"
+
+
+def _brain_cohort_entries(kw: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Every entry of :func:`~monai_igg.data.simulate_brain_cohort`'s datalist without its images: the subjects'
+    metadata and follow-up intervals, drawn from the same per-subject random streams in the same order."""
+    import numpy as np
+
+    labels = tuple(kw["diagnosis_labels"])
+    probs = None if kw["diagnosis_probs"] is None else [float(q) for q in kw["diagnosis_probs"]]
+    f_lo, f_hi = (int(n) for n in kw["num_followups"])
+    i_lo, i_hi = (float(x) for x in kw["interval_range"])
+    age_range = [float(x) for x in kw["age_range"]]
+    seeds = np.random.default_rng(kw["seed"]).integers(0, 2**62, size=int(kw["num_subjects"]))
+    entries = []
+    for i, s in enumerate(seeds):
+        rng = np.random.default_rng(int(s))
+        dx = str(rng.choice(labels, p=probs))
+        age = float(np.round(rng.uniform(*age_range), 1))
+        sex = str(rng.choice(["F", "M"]))
+        n_fu = int(rng.integers(f_lo, f_hi + 1))
+        intervals = np.round(np.cumsum(rng.uniform(i_lo, i_hi, size=n_fu)), 2)
+        sid = f"sub-{i:03d}"
+        for k, tau in enumerate(intervals, start=1):
+            entries.append({
+                "subject": sid, "session_source": "ses-0", "session_target": f"ses-{k}", "age": age, "sex": sex,
+                "diagnosis": dx, "interval_years": float(tau), "_seed": int(s),
+            })
+    return entries
+
+
+def _write_brain_baselines(kw: Mapping[str, Any], subjects: Mapping[str, int], out: Path) -> None:
+    """``<out>/<subject>/ses-0.nii.gz`` of the given subjects, computed as :func:`~monai_igg.data.simulate_brain_cohort`
+    computes them: the template warped by the subject's random geodesic, its gain field, Rician noise."""
+    import torch
+
+    from monai_igg import geodesic as g
+    from monai_igg.data.io import save_image
+
+    # the simulator's own helpers: the same size rules and the same noise, so the files are the same
+    from monai_igg.data.simulate import _normalise_size, _rician
+    from monai_igg.data.template import brain_box, load_template, ventricle_box
+
+    spatial_dims = int(kw["spatial_dims"])
+    size = _normalise_size(kw["size"], spatial_dims)
+    box_centre = kw.get("box_centre", "ventricles")
+    fov = kw.get("field_of_view_mm")
+    if fov is not None:
+        fov = list((brain_box if box_centre == "brain" else ventricle_box)(fov, spatial_dims)[1])
+    metric = g.FluidMetric(alpha=kw["alpha"], gamma=kw["gamma"], power=kw["power"])
+    dtype = torch.float64  # the simulator's precision
+    tpl = load_template(spatial_dims, size, keys=("image",), dtype=dtype, field_of_view_mm=fov, box_centre=box_centre)
+    affine = tpl["image"].affine.clone()
+    voxel_mm = float(torch.linalg.norm(affine[:3, :3], dim=0)[:spatial_dims].mean())
+    image = tpl["image"].as_tensor()[None]
+    for sid, seed in subjects.items():
+        gen = torch.Generator().manual_seed(int(seed) % (2**63))
+        v_subj = metric.random_velocity(1, size, max_displacement=kw["subject_displacement_mm"] / voxel_mm,
+                                        smoothness=kw["subject_smoothness"], generator=gen, dtype=dtype)
+        _, phi_inv = g.integrate(g.shoot(v_subj, metric, num_steps=kw["num_steps"], method=kw["method"]))
+        anat = g.warp(image, phi_inv[:, -1])
+        gain = metric.random_velocity(1, size, 1.0, smoothness=2.0, generator=gen, dtype=dtype)[:, :1]
+        src_clean = (anat * (1.0 + kw["gain_std"] * gain)).clamp_min(0.0)
+        # the random direction of the subject's progression comes next in its stream: drawn (and not used) so that
+        # the noise of the baseline is the cohort's
+        metric.random_velocity(1, size, 1.0, smoothness=2.0, generator=gen, dtype=dtype)
+        save_image(_rician(src_clean, kw["noise_std"], gen)[0], out / sid / "ses-0.nii.gz", affine)
+
+
+def _templates_ready(datalist: Path, key: str) -> bool:
+    try:
+        doc = json.loads(datalist.read_text())
+    except (OSError, ValueError):
+        return False
+    if not isinstance(doc, dict) or doc.get("templates_key") != key:
+        return False
+    return all((datalist.parent / e["source"]).is_file() for split in ("training", "validation", "test")
+               for e in doc.get(split, []))
+
+
+def simulated_templates_dir(
+    cache_dir: PathLike, task: str = "brain", data_list_key: str = "test", max_items: int | None = None,
+    **params: Any,
+) -> str:
+    """The templates that inference takes from the simulated cohort, simulated alone, in a folder of their own.
+
+    An inference run reads only the baselines (``source``) and the metadata of the first ``max_items`` entries of
+    one split; the cohort of :func:`simulated_dataset_dir` simulates every subject and every follow-up (minutes
+    in 2D, much longer in 3D). Subject ``i`` of :func:`~monai_igg.data.simulate_brain_cohort` depends only on
+    ``(seed, i)`` and the split only on the subjects' diagnoses, so the entries are drawn here for every subject
+    (cheap), split the same way, and only the baselines of the selected subjects are simulated: the same files as
+    the whole cohort's (``tests/test_bundles.py`` compares them). The folder ``<cache_dir>_templates`` holds them
+    and a ``datalist.json`` with the selected entries only (each ``target`` names the file of the whole cohort,
+    which is not simulated); it is reused while the parameters match.
+
+    Plant sets are simulated whole (they take well under a second), and so is a cohort whose folder already
+    holds a datalist (a training run's, reused when its parameters match).
+
+    Args:
+        cache_dir: the cohort's folder (:func:`simulated_dataset_dir`'s ``cache_dir``).
+        task: ``"brain"`` or ``"plant"``.
+        data_list_key: the split inference reads.
+        max_items: the number of entries it reads (None: all of the split).
+        params: the simulator's keyword arguments (the config's ``simulation`` section).
+
+    Returns:
+        the folder holding ``datalist.json``.
+
+    Raises:
+        ValueError: unknown task, simulator arguments or split.
+    """
+    import inspect
+
+    from monai_igg.data import simulate as sim
+    from monai_igg.data.datalist import split_subjects, write_datalist
+
+    if task != "brain" or (Path(cache_dir) / "datalist.json").is_file():
+        # the plant set is fast; a cohort already there (the training run's) is reused as it is, when its
+        # parameters match, so that inference reads the very templates the model was trained beside
+        return simulated_dataset_dir(cache_dir, task=task, **params)
+    sig = inspect.signature(sim.simulate_brain_cohort)
+    unknown = sorted(set(params) - set(sig.parameters) - {"out_dir"})
+    if unknown:
+        raise ValueError(f"simulation keys {unknown} are not arguments of simulate_brain_cohort.")
+    kw = {k: p.default for k, p in sig.parameters.items() if k not in ("out_dir", "overwrite")}
+    kw.update({k: v for k, v in params.items() if k != "overwrite"})
+    if data_list_key not in ("training", "validation", "test"):
+        raise ValueError(f"a simulated cohort has the lists training, validation and test, not {data_list_key!r}.")
+    key_doc = {"format": _TEMPLATES_FORMAT, "simulator": sim.GENERATOR_VERSION, "split": data_list_key,
+               "max_items": max_items, "params": kw}
+    key = hashlib.sha256(json.dumps(key_doc, sort_keys=True, default=str).encode()).hexdigest()
+    cohort = Path(cache_dir)
+    folder = cohort.parent / f"{cohort.name}_templates"
+    datalist = folder / "datalist.json"
+    if _templates_ready(datalist, key):
+        return str(folder)
+    entries = _brain_cohort_entries(kw)
+    splits = split_subjects(entries, fractions=kw["fractions"], seed=kw["seed"], stratify_key="diagnosis")
+    chosen = splits[data_list_key][: None if max_items is None else int(max_items)]
+    subjects = {e["subject"]: e["_seed"] for e in chosen}
+    with log_step(f"simulating the {len(subjects)} template(s) of the first {len(chosen)} {data_list_key!r} "
+                  f"entries of the {kw['num_subjects']}-subject cohort (baselines only) into {folder}", log=logger):
+        stage = folder.parent / f".{folder.name}.partial-{uuid.uuid4().hex[:8]}"
+        try:
+            _write_brain_baselines(kw, subjects, stage)
+            listed = []
+            for e in chosen:
+                e = {k: v for k, v in e.items() if k != "_seed"}
+                e["source"] = str(stage / e["subject"] / "ses-0.nii.gz")
+                e["target"] = str(cohort / e["subject"] / f"{e['session_target']}.nii.gz")
+                listed.append(e)
+            write_datalist(stage / "datalist.json", **{s: (listed if s == data_list_key else [])
+                                                       for s in ("training", "validation", "test")},
+                           metadata={"name": "templates of the monai-igg simulated brain cohort",
+                                     "description": "the baselines of the entries an inference run reads; the "
+                                                    "targets belong to the whole cohort and are not simulated",
+                                     "task": "brain", "diagnosis_labels": list(kw["diagnosis_labels"]),
+                                     "templates_key": key})
+            if folder.exists():  # an earlier parameter set's templates: a folder this function wrote
+                if not (folder / "datalist.json").is_file():
+                    raise ValueError(f"'{folder}' holds files that are not simulated templates; remove it.")
+                shutil.rmtree(folder)
+            os.replace(stage, folder)
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)
+    return str(folder)
 
 
 def split_dataset(

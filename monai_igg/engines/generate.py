@@ -31,13 +31,16 @@ import time
 import uuid
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import nibabel as nib
 import numpy as np
 import torch
 
 from .scan_input import Scan, ScanInputError, load_scan, prepare_scan
+
+if TYPE_CHECKING:
+    from monai_igg.metrics.calibration import BandCalibration
 
 __all__ = ["generate", "GenerateError", "ScanInputError", "resolve_instruction", "default_model_dir", "is_native_scan",
            "read_instruction", "REGIONS"]
@@ -232,6 +235,37 @@ def _regional_changes(detjac: torch.Tensor, shape: tuple, scale: float, template
     return out
 
 
+def _band_calibration(model_dir: Path) -> BandCalibration | None:
+    """The model's band calibration (``band_calibration.json`` beside the weights), or None with a log line."""
+    from monai_igg.metrics.calibration import BandCalibration
+
+    path = model_dir / "band_calibration.json"
+    if not path.is_file():
+        logger.info("no band_calibration.json in %s: the band is the raw mean -/+ 2 sd of the samples",
+                    _shown(model_dir))
+        return None
+    return BandCalibration.load(path)
+
+
+def _band_summary(calibration: BandCalibration | None, width: float, num_samples: int, images: torch.Tensor,
+                  model_image: np.ndarray) -> dict:
+    """How the band was made and how far apart the samples are (the last frame, in the brain, model grid)."""
+    inside = torch.from_numpy(np.asarray(model_image[0]) > 0.05)
+    last = images[:, -1][:, inside].double()  # (N, voxels)
+    spread = float((2.0 * last.var(0, unbiased=True)).mean().sqrt()) if last.shape[0] > 1 else 0.0
+    if calibration is not None:
+        raw = calibration.raw_coverage[1] if len(calibration.raw_coverage) > 1 else float("nan")
+        line = (f"mean -/+ {width:.2f} x sqrt(sd^2 + {calibration.floor:.3g}^2) of {num_samples} samples: the band "
+                f"that covered 95.4 % of the follow-ups of {calibration.num_pairs} validation pairs (mean -/+ 2 sd "
+                f"covered {raw:.2f} there)")
+    else:
+        line = f"mean -/+ 2 sd of {num_samples} samples, not calibrated (no band_calibration.json with the model)"
+    return {"summary": line, "half_width": round(width, 4), "calibrated": calibration is not None,
+            "floor": calibration.floor if calibration is not None else 0.0,
+            "sample_spread_rms": round(spread, 6),
+            "calibration": calibration.to_dict() if calibration is not None else None}
+
+
 def generate(
     scan: str | Path,
     instruction: str,
@@ -259,7 +293,8 @@ def generate(
         output_dir: the folder to write (see the module docstring).
         model_dir: folder with the 3D model's ``model.pt`` and ``model_autoencoder.pt`` (default: the 3D bundle's).
         covariates: explicit covariates that win over the parsed ones.
-        num_samples: sampled futures (the band is their mean -/+ 2 std).
+        num_samples: sampled futures (the band is their mean -/+ 2 std, or the width of the model's
+            ``band_calibration.json`` where it has one).
         num_inference_steps, scheduler, image_scale, text_scale: sampling settings (:class:`IGGSampler`).
         text_encoder: ``"minilm"`` (the bundles' encoder) or ``"none"``.
         taper_mm: band outside the brain mask over which the deformation falls to zero.
@@ -309,7 +344,8 @@ def generate(
     t = time.perf_counter()
     enc = build_text_encoder(text_encoder, device=device)
     sched = build_scheduler(scheduler, diff.num_train_timesteps, diff.schedule, prediction_type=diff.prediction_type)
-    sampler = IGGSampler(ae, diff, enc, scheduler=sched, device=device, progress=progress)
+    calibration = _band_calibration(model_dir)
+    sampler = IGGSampler(ae, diff, enc, scheduler=sched, device=device, progress=progress, calibration=calibration)
     gen = torch.Generator(device=device).manual_seed(int(seed))
     template = torch.from_numpy(prepared.model_image).to(device)
     res = sampler.sample(template, instruction if enc is not None else None, [cov], num_samples=num_samples,
@@ -340,7 +376,8 @@ def generate(
         return np.concatenate([raw.data[None].astype(np.float32), nmap.fill(raw.data, values)])
 
     native_future = dense(future)
-    native_low, native_high = dense(mean - 2 * std), dense(mean + 2 * std)
+    low, high = sampler.band_bounds(mean, std, num_samples)
+    native_low, native_high = dense(low), dense(high)
     detjac = nmap.jacobian_determinant(nmap.carry(res.phi[medoid].cpu()))
     native_folded = int((detjac <= 0).sum())
     logger.info("carried %d futures to the scan grid (%s voxels move): %.1f s", num_samples, f"{nmap.moving.size:,}",
@@ -367,6 +404,7 @@ def generate(
         "folding": {"model_space_fraction_per_sample": [round(float(f), 6) for f in res.folding_fraction],
                     "scan_grid_folded_voxels": native_folded,
                     "scan_grid_detjac_range": [round(float(detjac.min()), 4), round(float(detjac.max()), 4)]},
+        "band": _band_summary(calibration, sampler.band_half_width(), num_samples, images, prepared.model_image),
         "regions": _regional_changes(res.detjac.float().cpu(), model_shape, scale, template_box),
         "outputs": list(OUTPUT_FILES) + ["model_space/"],
     }
@@ -387,8 +425,9 @@ def generate(
         nib.save(_nifti(_frames_last(images[medoid].numpy()), model_affine), str(ms / "future.nii.gz"))
         nib.save(_nifti(_frames_last(res.detjac[medoid, :, 0].float().cpu().numpy()), model_affine),
                  str(ms / "detjac.nii.gz"))
-        nib.save(_nifti(_frames_last((band_mean - 2 * band_std).numpy()), model_affine), str(ms / "band_low.nii.gz"))
-        nib.save(_nifti(_frames_last((band_mean + 2 * band_std).numpy()), model_affine), str(ms / "band_high.nii.gz"))
+        model_low, model_high = sampler.band_bounds(band_mean, band_std, num_samples)
+        nib.save(_nifti(_frames_last(model_low.numpy()), model_affine), str(ms / "band_low.nii.gz"))
+        nib.save(_nifti(_frames_last(model_high.numpy()), model_affine), str(ms / "band_high.nii.gz"))
         summary["seconds"] = round(time.perf_counter() - start, 1)
         (staging / "summary.json").write_text(json.dumps(summary, indent=2))
         _commit(staging, output_dir)

@@ -6,13 +6,17 @@
 - :class:`IGGInferer` is a MONAI ``Inferer`` around :class:`~monai_igg.engines.sampler.IGGSampler`;
 - :class:`IGGSampleWriter` writes NIfTI / PNG / GIF sequences, DetJac maps, confidence maps and a
   ``summary.json``;
-- :func:`build_text_encoder` makes the text encoder by name.
+- :func:`build_text_encoder` makes the text encoder by name;
+- :func:`read_instruction` reads ``--instruction_file`` (text that is never evaluated as code);
+- :func:`log_step` logs a step that may take a while.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -26,16 +30,68 @@ from monai_igg.engines.sample_writer import IGGSampleWriter  # re-exported: the 
 from monai_igg.networks.covariates import covariate_keys
 
 __all__ = [
+    "log_step",
+    "read_instruction",
     "build_text_encoder",
     "inference_items",
     "InferenceDataset",
     "list_collate",
     "IGGPrepareBatch",
     "IGGInferer",
+    "load_band_calibration",
     "IGGSampleWriter",
 ]
 
 logger = logging.getLogger(__name__)
+
+
+@contextmanager
+def log_step(what: str, threshold_s: float = 2.0, log: logging.Logger | None = None) -> Iterator[None]:
+    """Log the start of a step that may take a while, and its duration when it took ``threshold_s`` or more.
+
+    A run that goes quiet for minutes looks hung; one line before the wait says what it waits for.
+
+    Args:
+        what: the step, e.g. ``"loading the text encoder 'minilm'"``.
+        threshold_s: the shortest duration that is logged at the end.
+        log: the logger (default: this module's).
+    """
+    log = logger if log is None else log
+    log.info(f"{what} ...")
+    t0 = time.perf_counter()
+    yield
+    took = time.perf_counter() - t0
+    if took >= threshold_s:
+        log.info(f"{what}: done in {took:.1f} s")
+
+
+def read_instruction(instruction: str | None, instruction_file: PathLike | None = None) -> str | None:
+    """The instruction of an inference run: the content of ``instruction_file`` when given, else ``instruction``.
+
+    MONAI's config parser evaluates an override that begins with ``$`` as Python; text read from a file is never
+    evaluated, so ``--instruction_file`` is the way to pass text that comes from elsewhere.
+
+    Args:
+        instruction: the ``--instruction`` text (None: none).
+        instruction_file: a UTF-8 text file (its surrounding white space is dropped).
+
+    Returns:
+        the instruction, or None.
+
+    Raises:
+        BundleInputError: the file cannot be read as UTF-8 text.
+    """
+    from monai_igg.engines.checks import BundleInputError
+
+    if instruction_file is None:
+        return instruction
+    path = Path(instruction_file)
+    try:
+        return path.read_text(encoding="utf-8").strip()
+    except (OSError, UnicodeDecodeError) as e:
+        raise BundleInputError(
+            f"--instruction_file '{path}' cannot be read as UTF-8 text ({type(e).__name__}); give a text file."
+        ) from e
 
 
 def build_text_encoder(name: str | None = "minilm", device: Any = "cpu", **kwargs: Any):
@@ -50,13 +106,14 @@ def build_text_encoder(name: str | None = "minilm", device: Any = "cpu", **kwarg
     key = "none" if name is None else str(name).lower()
     if key == "none":
         return None
-    if key == "minilm":
-        return MiniLMTextEncoder(device=device, **kwargs)
-    if key == "clip":
-        return CLIPTextEncoder(device=device, **kwargs)
-    if key == "precomputed":
+    if key not in ("minilm", "clip", "precomputed"):
+        raise ValueError(f"text encoder must be 'minilm', 'clip', 'precomputed' or None, got {name!r}.")
+    with log_step(f"loading the text encoder {key!r}"):
+        if key == "minilm":
+            return MiniLMTextEncoder(device=device, **kwargs)
+        if key == "clip":
+            return CLIPTextEncoder(device=device, **kwargs)
         return PrecomputedTextEncoder(**kwargs)
-    raise ValueError(f"text encoder must be 'minilm', 'clip', 'precomputed' or None, got {name!r}.")
 
 
 _COVARIATE_KEYS = {task: covariate_keys(task) for task in ("brain", "plant")}  # owner: networks.covariates
@@ -117,8 +174,10 @@ def inference_items(
     """
     from monai_igg.data.datalist import load_longitudinal_datalist
     from monai_igg.data.dataset import build_text
+    from monai_igg.engines.checks import as_bool
     from monai_igg.transforms.instruction_parser import merge_covariates, parse_instruction
 
+    parse_instructions = as_bool(parse_instructions, "parse_instructions")
     if items is not None:
         raw = [dict(i) for i in items]
     elif template is not None:
@@ -184,22 +243,35 @@ class InferenceDataset(torch.utils.data.Dataset):
         items: the entries.
         task: ``"brain"`` or ``"plant"``.
         transform: optional callable applied to each loaded dict (e.g. a MONAI ``Resized``).
+        value_range: the intensity range the model was trained on (``inference_data_format``); None: not checked.
+        intensity: what to do with a template outside it: ``"normalise"`` (rescale min-max onto it) or
+            ``"refuse"`` (see :func:`monai_igg.engines.checks.fit_intensity`).
     """
 
     def __init__(
-        self, items: Sequence[Mapping[str, Any]], task: str = "brain", transform: Any = None
+        self, items: Sequence[Mapping[str, Any]], task: str = "brain", transform: Any = None,
+        value_range: Sequence[float] | None = None, intensity: str = "normalise",
     ) -> None:
         self.items = [dict(i) for i in items]
         self.task = task
         self.transform = transform
+        self.value_range = None if value_range is None else (float(value_range[0]), float(value_range[1]))
+        self.intensity = intensity
 
     def __len__(self) -> int:
         return len(self.items)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
+        from monai_igg.engines.checks import fit_intensity
+
         d = dict(self.items[index])
         d["source_path"] = str(d["source"])
         d["source"] = _load_template(d["source"], self.task)
+        if self.value_range is not None:
+            # the bundles' pre-flight check has logged the rescale already, before any model was loaded
+            d["source"], original = fit_intensity(d["source"], self.value_range, self.intensity, d["source_path"])
+            if original is not None:
+                logger.debug(f"template '{d['source_path']}' rescaled from [{original[0]:g}, {original[1]:g}].")
         if self.transform is not None:
             d = self.transform(d)
         return d
@@ -235,6 +307,25 @@ class IGGPrepareBatch:
         return templates, None, (), {"texts": [str(i.get("text") or "") for i in items], "covariates": covs}
 
 
+def load_band_calibration(model_dir: PathLike) -> Any:
+    """The band calibration beside a model's weights (``model_dir/band_calibration.json``, written by the bundles'
+    ``evaluate``), or None with a log line when there is none.
+
+    Raises:
+        ValueError: a file that is not a band calibration (naming it).
+    """
+    from monai_igg.metrics.calibration import BandCalibration
+
+    path = Path(model_dir) / "band_calibration.json"
+    if not path.is_file():
+        logger.info("no band calibration in %s: the confidence band is the raw mean -/+ 2 std", model_dir)
+        return None
+    cal = BandCalibration.load(path)
+    logger.info("band calibration %s: fit on %d validation pairs, 2 sd -> %.2f sd", path, cal.num_pairs,
+                cal.half_width(2.0))
+    return cal
+
+
 class IGGInferer(Inferer):
     """MONAI ``Inferer`` that samples IGG sequences: ``inferer(templates, diffusion, texts, covariates)``.
 
@@ -249,8 +340,12 @@ class IGGInferer(Inferer):
         confidence_batch_size: samples generated at once for the band.
         batch_size: samples denoised together.
         seed: seed of the sampling noise (each call advances it, so batches differ).
-        progress: progress bar.
+        progress: a progress bar of the denoising steps (and of the confidence band's batches); ``true`` /
+            ``false`` strings are read strictly.
         parse_instructions: let the sampler fill missing covariates from the instruction texts.
+        calibration: the model's :class:`~monai_igg.metrics.BandCalibration` (see :func:`load_band_calibration`):
+            the confidence band's width that covered the nominal fraction on the validation split; None: the raw
+            ``mean -/+ 2 std``.
 
     Returns (``__call__``): dict with ``"samples"`` (:class:`~monai_igg.engines.sampler.IGGSample`, M *
     num_samples rows) and ``"confidence"`` (list of M :class:`ConfidenceBand`, or None).
@@ -269,9 +364,12 @@ class IGGInferer(Inferer):
         confidence_batch_size: int = 50,
         batch_size: int | None = None,
         seed: int = 0,
-        progress: bool = False,
+        progress: bool = True,
         parse_instructions: bool = True,
+        calibration: Any = None,
     ) -> None:
+        from monai_igg.engines.checks import as_bool
+
         super().__init__()
         if num_samples < 1 or confidence_samples < 0:
             raise ValueError(
@@ -288,8 +386,9 @@ class IGGInferer(Inferer):
         self.confidence_batch_size = int(confidence_batch_size)
         self.batch_size = batch_size
         self.seed = int(seed)
-        self.progress = progress
-        self.parse_instructions = bool(parse_instructions)
+        self.progress = as_bool(progress, "sampling_progress")
+        self.parse_instructions = as_bool(parse_instructions, "parse_instructions")
+        self.calibration = calibration
         self._calls = 0
         self._sampler = None
 
@@ -305,6 +404,7 @@ class IGGInferer(Inferer):
                 device=device,
                 progress=self.progress,
                 parse_instructions=self.parse_instructions,
+                calibration=self.calibration,
             )
         return self._sampler
 

@@ -50,10 +50,15 @@ class ConfidenceBand:
     """Pixel-wise statistics over samples (paper: 1000 samples, band = mean -/+ 2 std).
 
     Attributes:
-        mean, std, lower, upper: ``(T+1, C, *S)``; ``std`` is the unbiased sample std.
+        mean, std, lower, upper: ``(T+1, C, *S)``; ``std`` is the unbiased sample std; the band is
+            ``mean -/+ half_width std``.
         detjac_mean: ``(T+1, 1, *S)`` mean Jacobian determinant over samples.
         folding_fraction: mean over samples of the per-sample folded-voxel fraction.
         num_samples: number of samples used.
+        half_width: the band's half-width: 2 sample stds, or with a calibration that many of its effective stds
+            ``√((r·std)² + band_floor²)`` (:meth:`~monai_igg.metrics.BandCalibration.effective_std`).
+        calibrated: whether the band comes from a :class:`~monai_igg.metrics.BandCalibration`.
+        band_floor: the calibration's floor (intensity units; 0 without one).
     """
 
     mean: torch.Tensor
@@ -63,6 +68,9 @@ class ConfidenceBand:
     detjac_mean: torch.Tensor
     folding_fraction: float
     num_samples: int
+    half_width: float = 2.0
+    calibrated: bool = False
+    band_floor: float = 0.0
 
 
 class RunningMoments:

@@ -21,13 +21,20 @@ from torch.optim.swa_utils import AveragedModel
 from tqdm.auto import tqdm
 
 from monai_igg.geodesic import integrate, jacobian_determinant, warp
+from monai_igg.metrics import BandCalibration
 from monai_igg.networks.guidance import check_guidance_scales, guided_noise
 from monai_igg.networks.schedulers import build_scheduler, set_inference_timesteps
 from monai_igg.networks.text import TextEmbedding, TextEncoder
+from monai_igg.transforms.checks import source_name
 
 from .sample_results import ConfidenceBand, IGGSample, RunningMoments
 
-__all__ = ["IGGSampler", "IGGSample", "ConfidenceBand", "RunningMoments"]
+__all__ = ["IGGSampler", "IGGSample", "ConfidenceBand", "RunningMoments", "MAX_TEMPLATE_ABS"]
+
+#: the largest template magnitude accepted: templates are intensity-normalised scans (the preprocessing maps
+#: them to [0, 1]) and even raw 16-bit intensities stay below 7e4, so a larger value is a unit or scaling slip,
+#: which would otherwise surface only as non-finite velocities deep in the sampler.
+MAX_TEMPLATE_ABS = 1e6
 
 
 class IGGSampler:
@@ -58,6 +65,10 @@ class IGGSampler:
         canonical_instructions: where the covariates of a call (given or parsed) are complete, encode the
             instruction in the wording the model was trained on (``BuildInstruction``) instead of the typed
             one, so that paraphrases of one request give the same sample.
+        calibration: a :class:`~monai_igg.metrics.BandCalibration` fit on the validation split (the bundles'
+            ``models/band_calibration.json``, written by their ``evaluate``): :meth:`confidence`'s band is then
+            ``calibration.bounds(mean, std, 2, K)``, the band that covered the nominal 95.4 % there.
+            ``None``: the raw ``mean -/+ 2 std``.
 
     Raises:
         ValueError: autoencoder and diffusion that do not fit together (latent size, channels, frames),
@@ -68,7 +79,11 @@ class IGGSampler:
                  text_encoder: TextEncoder | None = None, scheduler: Any = None,
                  device: torch.device | str | None = None, progress: bool = True, eta: float = 0.0,
                  clip_latents: float | str | None = "auto", clip_margin: float = 1.25,
-                 parse_instructions: bool = True, canonical_instructions: bool = True) -> None:
+                 parse_instructions: bool = True, canonical_instructions: bool = True,
+                 calibration: BandCalibration | None = None) -> None:
+        if calibration is not None and not isinstance(calibration, BandCalibration):
+            raise TypeError(f"calibration must be a BandCalibration or None, got {type(calibration).__name__}.")
+        self.calibration = calibration
         if isinstance(diffusion, AveragedModel):
             diffusion = diffusion.module
         self.diffusion = diffusion
@@ -149,6 +164,20 @@ class IGGSampler:
             raise ValueError(
                 f"template must be (C, *S) or (M, C, *S) with C={m.image_channels}, S={m.image_shape} — the size "
                 f"the model was trained for — got shape {tuple(template.shape)}."
+            )
+        # before the float32 cast, which would turn a too large float64 value into inf
+        bad = int((~torch.isfinite(t)).sum()) if t.is_floating_point() else 0
+        if bad:
+            raise ValueError(
+                f"template {source_name(template)!r} has {bad} non-finite voxel(s) (NaN or Inf) out of {t.numel()}; "
+                f"give a finite image (monai_igg.transforms.EnsureFinite(replace_with=...) repairs one)."
+            )
+        peak = float(t.abs().amax()) if t.numel() else 0.0
+        if peak > MAX_TEMPLATE_ABS:
+            raise ValueError(
+                f"template {source_name(template)!r} reaches |value| = {peak:.3g}, beyond MAX_TEMPLATE_ABS = "
+                f"{MAX_TEMPLATE_ABS:g}: a template is an intensity-normalised scan (the preprocessing maps it to "
+                f"[0, 1]); rescale it (e.g. monai.transforms.ScaleIntensity)."
             )
         return t.to(self.device, torch.float32)
 
@@ -359,8 +388,11 @@ class IGGSampler:
             :class:`IGGSample` with N = M * num_samples rows, pair-major.
 
         Raises:
-            ValueError: a template size the model was not trained for, a number of texts that differs
-                from the number of templates, negative guidance scales, ``num_samples < 1``.
+            ValueError: a template size the model was not trained for, a template with NaN / Inf voxels or
+                values beyond :data:`MAX_TEMPLATE_ABS`, a covariate outside its range (an age outside [0, 130],
+                a negative or infinite interval, a bool; see
+                :data:`~monai_igg.networks.covariates.COVARIATE_BOUNDS`), a number of texts that differs from the
+                number of templates, negative guidance scales, ``num_samples < 1``.
         """
         templates, cond, context = self._prepare(template, texts, covariates, image_scale, text_scale,
                                                  num_samples)
@@ -393,8 +425,9 @@ class IGGSampler:
         num_inference_steps: int | None = 50,
         generator: torch.Generator | None = None,
     ) -> ConfidenceBand:
-        """Pixel-wise mean, std and 95 % band (mean -/+ 2 std) over ``num_samples`` sequences of one
-        template / text pair, streamed (memory independent of ``num_samples``).
+        """Pixel-wise mean, std and 95 % band over ``num_samples`` sequences of one template / text pair, streamed
+        (memory independent of ``num_samples``). The band is ``mean -/+ 2 std``, or the sampler's
+        ``calibration.bounds(mean, std, 2, num_samples)``.
 
         Args:
             template: ``(C, *S)`` or ``(1, C, *S)``.
@@ -430,6 +463,22 @@ class IGGSampler:
         assert images.mean is not None and detjac.mean is not None
         mean = images.mean.to(torch.float32)
         std = images.variance().sqrt().to(torch.float32)
-        return ConfidenceBand(mean=mean, std=std, lower=mean - 2 * std, upper=mean + 2 * std,
+        lower, upper = self.band_bounds(mean, std, num_samples)
+        return ConfidenceBand(mean=mean, std=std, lower=lower, upper=upper,
                               detjac_mean=detjac.mean.to(torch.float32), folding_fraction=folded / num_samples,
-                              num_samples=num_samples)
+                              num_samples=num_samples, half_width=self.band_half_width(),
+                              calibrated=self.calibration is not None,
+                              band_floor=self.calibration.floor if self.calibration is not None else 0.0)
+
+    def band_half_width(self, k: float = 2.0) -> float:
+        """The band's half-width at nominal level ``erf(k / √2)``: in sample stds without a calibration (``k``),
+        in the calibration's effective stds ``√((r·std)² + floor²)`` with one."""
+        return float(self.calibration.half_width(k)) if self.calibration is not None else float(k)
+
+    def band_bounds(self, mean: torch.Tensor, std: torch.Tensor, num_samples: int,
+                    k: float = 2.0) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(lower, upper)`` of the band at level ``erf(k / √2)`` from ``num_samples`` samples' mean and std:
+        the calibration's :meth:`~monai_igg.metrics.BandCalibration.bounds`, or ``mean -/+ k std``."""
+        if self.calibration is not None:
+            return self.calibration.bounds(mean, std, k, num_samples)
+        return mean - k * std, mean + k * std

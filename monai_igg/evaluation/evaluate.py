@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -14,12 +16,16 @@ from torch import nn
 
 from monai_igg.engines.checks import check_output_dir
 from monai_igg.engines.sampler import IGGSampler
+from monai_igg.evaluation.band import calibrate_band
 from monai_igg.evaluation.dose import evaluate_dose_response
 from monai_igg.evaluation.generation import evaluate_generation
 from monai_igg.evaluation.geodesic import evaluate_geodesic
 from monai_igg.evaluation.report import write_report
+from monai_igg.metrics import BandCalibration, plot_band_reliability
 
 __all__ = ["evaluate_igg", "held_out_pairs", "ssim_metric"]
+
+logger = logging.getLogger(__name__)
 
 
 def held_out_pairs(datalist: PathLike, data_list_key: str = "test", task: str = "brain",
@@ -72,6 +78,8 @@ def evaluate_igg(
     max_templates: int | None = None,
     seed: int = 0,
     plot: bool = True,
+    calibration_split: str | None = "validation",
+    calibration_file: PathLike | None = None,
 ) -> dict[str, Any]:
     """Evaluate a trained IGG model on the held-out pairs; write ``report.json`` and ``report.md``.
 
@@ -79,6 +87,9 @@ def evaluate_igg(
     2. **Generation** (stage 2, :func:`~monai_igg.evaluation.evaluate_generation`): ``num_samples`` sequences
        per pair with its real instruction and covariates, SSIM against the real follow-up beside the
        template's, folding, and the sampled regional change against the truth.
+    2b. **The band** of the sampled futures: a :class:`~monai_igg.metrics.BandCalibration` is fit on the
+       ``calibration_split`` pairs (:func:`~monai_igg.evaluation.band.calibrate_band`) and the held-out pairs'
+       band is scored raw and calibrated, with the samples' diversity; ``band_reliability.png`` shows both.
     3. **Dose-response** (:func:`~monai_igg.evaluation.evaluate_dose_response`) over ``dose_values`` of
        ``dose_covariate`` per group (e.g. diagnosis CN / AD), ``dose_samples`` sequences per cell.
 
@@ -93,7 +104,11 @@ def evaluate_igg(
         shooting_method: EPDiff integrator of the numerical reference.
         dose_covariate, dose_values, dose_groups, dose_region, dose_samples, max_templates: dose-response.
         seed: sampling seed.
-        plot: also write ``geodesic_error.png`` and ``dose_response.png``.
+        plot: also write ``geodesic_error.png``, ``dose_response.png`` and ``band_reliability.png``.
+        calibration_split: the split the band is calibrated on (only ``"validation"``; None: no calibration,
+            and a datalist without that split gets none, with a log line).
+        calibration_file: also write the calibration there (e.g. beside the weights, where inference finds it);
+            it is always written to ``output_dir/band_calibration.json``.
 
     Returns:
         the report dict (also in ``report.json``).
@@ -125,10 +140,26 @@ def evaluate_igg(
     sampler = IGGSampler(ae, diffusion, text_encoder, scheduler=scheduler, device=device, progress=False)
     kw = dict(image_scale=image_scale, text_scale=text_scale, num_inference_steps=num_inference_steps,
               batch_size=batch_size)
+    calibration = None
+    if calibration_split is not None and num_samples >= 2:
+        calibration = _fit_calibration(sampler, datalist, calibration_split, task, text_encoder is not None,
+                                       num_samples, max_pairs, device, plain, seed, kw)
+        if calibration is not None:
+            calibration.save(out_dir / "band_calibration.json")
+            if calibration_file is not None:
+                calibration.save(calibration_file)
     report["generation"] = evaluate_generation(
         sampler, src, tgt, items, ssim, task=task, use_text=text_encoder is not None, num_samples=num_samples,
-        region=dose_region, generator=torch.Generator(device=device).manual_seed(seed), **kw,
+        region=dose_region, generator=torch.Generator(device=device).manual_seed(seed), calibration=calibration,
+        **kw,
     )
+    report["band"] = report["generation"].pop("band", None)
+    if plot and report["band"] is not None:
+        curves = {"raw": report["band"]["raw"]}
+        if report["band"]["calibrated"] is not None:
+            curves["calibrated (validation fit)"] = report["band"]["calibrated"]
+        plot_band_reliability(curves, out_dir / "band_reliability.png",
+                              title=f"band of the sampled futures, K = {num_samples}")
     ranges = diffusion.training_ranges() if hasattr(diffusion, "training_ranges") else {}
     report["dose_response"] = evaluate_dose_response(
         sampler, items, task=task, text_encoder=text_encoder, datalist=datalist, dose_covariate=dose_covariate,
@@ -138,3 +169,20 @@ def evaluate_igg(
     )
     write_report(report, out_dir)
     return report
+
+
+def _fit_calibration(sampler: Any, datalist: PathLike, split: str, task: str, use_text: bool, num_samples: int,
+                     max_pairs: int | None, device: torch.device, plain: Any, seed: int,
+                     kw: Mapping[str, Any]) -> BandCalibration | None:
+    if not json.loads(Path(datalist).read_text(encoding="utf-8")).get(split):
+        logger.info("datalist %s has no %r pairs: the band stays uncalibrated", datalist, split)
+        return None
+    items = held_out_pairs(datalist, split, task, max_pairs)
+    logger.info("calibrating the band on %d %s pairs (%d samples each)", len(items), split, num_samples)
+    src = torch.stack([plain(i["source"]) for i in items])
+    tgt = torch.stack([plain(i["target"]) for i in items])
+    # another seed than the test's: the calibration must not share the test samples' noise
+    gen = torch.Generator(device=device).manual_seed(seed + 7919)
+    return calibrate_band(sampler, src, tgt, items, task=task, use_text=use_text, num_samples=num_samples,
+                          generator=gen, split=split, **kw)
+

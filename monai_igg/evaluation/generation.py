@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from monai_igg.evaluation.band import band_report
 from monai_igg.evaluation.dose import region_expansion, region_map, spearman
 from monai_igg.networks.covariates import covariate_keys
 
@@ -25,6 +26,7 @@ def evaluate_generation(
     num_samples: int = 8,
     region: str = "ventricles",
     generator: torch.Generator | None = None,
+    calibration: Any = None,
     **sample_kwargs: Any,
 ) -> dict[str, Any]:
     """Sample ``num_samples`` sequences per held-out pair with the pair's own instruction and covariates.
@@ -44,11 +46,15 @@ def evaluate_generation(
         num_samples: samples per pair.
         region: ``"ventricles"`` (brain) or ``"foreground"`` (plant).
         generator: RNG of the sampling device.
+        calibration: the validation split's :class:`~monai_igg.metrics.BandCalibration` (None: the band is
+            scored raw only).
         sample_kwargs: further :meth:`IGGSampler.sample` arguments (guidance scales, steps, batch size).
 
     Returns:
         ``{"samples_per_pair", "ssim_mean_sample", "ssim_per_sample", "ssim_template",
-        "fraction_samples_without_folding", "detjac_min", "detjac_max"[, "region_response"]}``.
+        "fraction_samples_without_folding", "detjac_min", "detjac_max"[, "band"][, "region_response"]}``;
+        ``band`` (for ``num_samples >= 2``): :func:`~monai_igg.evaluation.band.band_report` of the sampled
+        futures against the follow-ups.
     """
     keys = covariate_keys(task)
     texts = [str(i.get("text") or "") for i in items] if use_text else None
@@ -68,6 +74,9 @@ def evaluate_generation(
         "detjac_min": float(res.detjac.min()),
         "detjac_max": float(res.detjac.max()),
     }
+    if num_samples >= 2:
+        futures = last.reshape(len(items), num_samples, *last.shape[1:]).clamp(0, 1)
+        report["band"] = band_report(futures, source, target, task=task, calibration=calibration)
     sampled, truth = [], []
     for j, item in enumerate(items):
         r_s = region_map(item, region, task, "source")

@@ -85,9 +85,26 @@ def report_summary(report: Mapping[str, Any], report_path: PathLike | None = Non
         f"  SSIM of the mean sample vs follow-up {gen['ssim_mean_sample']:.4f} "
         f"(template alone {gen['ssim_template']:.4f})"
     )
+    band = report.get("band")
+    if band:
+        lines.append("  " + band_line(band))
     if report_path is not None:
         lines.append(f"  report: {report_path}")
     return "\n".join(lines)
+
+
+def band_line(band: Mapping[str, Any]) -> str:
+    """One line on the band of the futures: its coverage at k = 1, 2, 3, raw and calibrated, and the diversity."""
+    def cov(c: Mapping[str, Any]) -> str:
+        return "/".join(f"{x:.2f}" for x in c["coverage"])
+
+    nominal = "/".join(f"{x:.2f}" for x in band["raw"]["nominal"])
+    text = f"band of the futures (mean ± 1/2/3 sd, K = {band['num_samples']}): covers {cov(band['raw'])}"
+    if band.get("calibrated"):
+        text += f" raw, {cov(band['calibrated'])} calibrated on validation"
+    div = band["diversity"]
+    return (text + f" (nominal {nominal}); sample spread / distance to the follow-up "
+            f"{div['pairwise_rms']:.4f} / {div['to_truth_rms']:.4f}")
 
 
 def print_report_summary(report: Mapping[str, Any], output_dir: PathLike) -> str:
@@ -138,6 +155,19 @@ def _markdown(r: Mapping[str, Any]) -> str:
             f"{_fmt(rr['ground_truth_mean'])} (MAE {_fmt(rr['mean_absolute_error'])}, Spearman "
             f"{_fmt(rho) if rho is not None else 'n/a'})"
         )
+    band = r.get("band")
+    if band:
+        cal = band.get("calibration")
+        raw_widths = "/".join(f"{w:g}" for w in band["raw"]["half_widths"])
+        widths = f"- half-widths in sample sds at k = 1/2/3: raw {raw_widths}"
+        if band.get("calibrated"):
+            widths += ("; calibrated " + "/".join(f"{w:.2f}" for w in band["calibrated"]["half_widths"])
+                       + f" (fit on {cal['num_pairs']} {cal['split']} pairs of {len(cal['subjects'])} subjects, "
+                       f"K = {cal['num_samples']})")
+        else:
+            widths += "; no calibration (no validation pairs)"
+        lines += ["", "### The band of the futures", "", f"- {band_line(band)}", widths,
+                  "- `band_reliability.png`: coverage against nominal, with the diagonal"]
     lines += ["", f"## 3. Dose-response ({d['covariate']} -> mean DetJac in {d['region']})", ""]
     if d["groups"]:
         lines += [

@@ -49,8 +49,10 @@ from monai_igg.baselines import VDMSampler, VideoDiffusionBaseline, frame_datase
 from monai_igg.engines.bundle import export_diffusion, simulated_dataset_dir
 from monai_igg.engines.sampler import IGGSample, IGGSampler
 from monai_igg.engines.stage2 import build_stage2_trainer
+from monai_igg.evaluation.band import sample_diversity
 from monai_igg.evaluation.dose import spearman
 from monai_igg.metrics import (
+    BandCalibration,
     InceptionFeatureExtractor,
     band_coverage,
     fid,
@@ -80,13 +82,17 @@ TABLE1_DATASETS: dict[str, dict[str, Any]] = {
               "foreground_threshold": 0.5,
               "dose": "interval_hours", "dose_values": (8.0, 24.0, 48.0, 64.0), "patch_size": 4},
 }
+#: the diagnoses whose dose rho the table gives one by one (the brain cohort's; the plant has none)
+DOSE_GROUPS: tuple[str, ...] = ("CN", "AD")
 #: the image-space baselines of the table: row name -> ``residual`` of :class:`VideoDiffusionBaseline`
 VDM_VARIANTS: dict[str, bool] = {"VDM": False, "VDM-residual": True}
 #: (key, header) of the columns of ``table1.md``
 TABLE1_COLUMNS: tuple[tuple[str, str], ...] = (
     ("sequence_frechet", "seq. Fréchet ↓"), ("fid", "FID ↓"), ("kid", "KID ↓"), ("ssim", "SSIM ↑"),
     ("is", "IS ↑"), ("topology_error_rate", "topology err. ↓"), ("folding_fraction", "folding ↓"),
-    ("dose_rho", "dose ρ ↑"), ("band_coverage_2sd", "2σ coverage (nominal 0.954)"),
+    ("dose_rho", "dose ρ ↑"), ("dose_rho_CN", "ρ CN ↑"), ("dose_rho_AD", "ρ AD ↑"),
+    ("band_coverage_2sd", "2σ coverage raw (nominal 0.954)"),
+    ("band_coverage_2sd_calibrated", "2σ coverage calibrated"), ("diversity_ratio", "spread / error (1 ideal)"),
 )
 
 
@@ -274,16 +280,27 @@ def _region_ratio(frames: torch.Tensor, template: torch.Tensor, region: torch.Te
 
 
 def _dose_rho(sample_fn: Any, items: Sequence[Mapping], task: str, dose_key: str, dose_values: Sequence[float],
-              num_templates: int, num_samples: int, threshold: float) -> float:
-    """Spearman rho of the image-based region change against the requested dose, over templates and doses."""
+              num_templates: int, num_samples: int, threshold: float) -> dict[str, Any]:
+    """Spearman rho of the image-based region change against the requested dose, over templates and doses: pooled,
+    and per diagnosis (CN, AD; ``num_templates`` templates of each) where the items have one.
+
+    Returns:
+        ``{"pooled": rho, "per_group": {group: rho}}`` (``per_group`` empty without diagnoses).
+    """
     from monai_igg.data.dataset import build_text
 
     keys = covariate_keys(task)
     seen: dict[str, Mapping] = {}
     for it in items:
         seen.setdefault(str(it.get("subject")), it)
-    doses, responses = [], []
-    for it in list(seen.values())[:num_templates]:
+    groups = {str(it.get("diagnosis")) for it in seen.values()} & set(DOSE_GROUPS)
+    if groups:  # num_templates of each diagnosis, so that each group's rho has templates behind it
+        chosen = [it for g in DOSE_GROUPS if g in groups
+                  for it in [x for x in seen.values() if str(x.get("diagnosis")) == g][:num_templates]]
+    else:
+        chosen = list(seen.values())[:num_templates]
+    doses, responses, labels = [], [], []
+    for it in chosen:
         src = _plain(it["source"])
         region = _plain(it["source_ventricles"])[0] if task == "brain" and "source_ventricles" in it else None
         if task == "brain" and region is None:
@@ -296,7 +313,14 @@ def _dose_rho(sample_fn: Any, items: Sequence[Mapping], task: str, dose_key: str
             resp = _region_ratio(frames.clamp(0, 1), src, region, task, threshold)
             doses += [float(d)] * len(resp)
             responses += resp.tolist()
-    return spearman(doses, responses) if len(set(doses)) > 1 else float("nan")
+            labels += [str(it.get("diagnosis"))] * len(resp)
+
+    def rho(sel: list[int]) -> float:
+        ds = [doses[i] for i in sel]
+        return spearman(ds, [responses[i] for i in sel]) if len(set(ds)) > 1 else float("nan")
+
+    per_group = {g: rho([i for i, lab in enumerate(labels) if lab == g]) for g in DOSE_GROUPS if g in groups}
+    return {"pooled": rho(list(range(len(doses)))), "per_group": per_group}
 
 
 def _dose_measure_check(truth: torch.Tensor, src: torch.Tensor, items: Sequence[Mapping], task: str,
@@ -345,18 +369,57 @@ def _figure(path: Path, name: str, truth: torch.Tensor, igg: torch.Tensor, detja
     fig.savefig(path, format="png")
 
 
-def _row(gen: Mapping[str, Any], ssim: Mapping[str, Any], topo: float, folding: float | None, rho: float,
-         cover: Mapping[str, Any], wall: float | None) -> dict[str, Any]:
+def _calibrations(samplers: Mapping[str, Any], datalist: Path, task: str, metric: Any, num_steps: int,
+                  reg: Mapping[str, Any], settings: Mapping[str, Any], spec: Mapping[str, Any], out: Path, name: str,
+                  device: torch.device, seed: int, use_cov: bool) -> dict[str, BandCalibration]:
+    """Each model's band calibration, fit on the validation split's pairs (never the test pairs) at the table's K."""
+    from monai_igg.data import LongitudinalDataset
+
+    if not json.loads(datalist.read_text()).get("validation"):
+        logger.info("%s: no validation pairs, the bands stay uncalibrated", name)
+        return {}
+    val = LongitudinalDataset(datalist, "validation", task=task, load_ground_truth=True)
+    count = len(val) if settings["max_pairs"] is None else min(len(val), int(settings["max_pairs"]))
+    items = [val[i] for i in range(count)]
+    truth = frame_dataset(items, metric, num_steps, covariates=None, register_kwargs=reg,
+                          cache_file=out / "cache" / f"frames_{name}_validation.pt",
+                          description={"dataset": name, "split": "validation", "n": len(items)}).targets.to(device)
+    src = torch.stack([_plain(i["source"]) for i in items]).to(device)
+    texts = [str(i.get("text") or "") for i in items]
+    keys = covariate_keys(task)
+    covs = [{k: i[k] for k in keys if i.get(k) is not None} for i in items] if use_cov else None
+    mask = _masks(src, task, spec["foreground_threshold"])[:, None]
+    subjects = sorted({str(i.get("subject")) for i in items})
+    k_s, steps = int(settings["num_samples"]), int(settings["num_inference_steps"])
+    found = {}
+    for model, sampler in samplers.items():
+        gen = torch.Generator(device=device).manual_seed(seed + 2)  # not the test samples' noise
+        r = sampler.sample(src, texts, covs, num_samples=k_s, num_inference_steps=steps, generator=gen)
+        frames = r.images.reshape(len(items), k_s, *r.images.shape[1:]) if isinstance(r, IGGSample) else r
+        found[model] = BandCalibration.fit(frames.clamp(0, 1), truth, mask=mask, subjects=subjects)
+        logger.info("%s: %s band calibrated on %d validation pairs (2σ half-width %.2f sds)", name, model,
+                    len(items), found[model].half_width(2.0))
+    return found
+
+
+def _row(gen: Mapping[str, Any], ssim: Mapping[str, Any], topo: float, folding: float | None,
+         rho: Mapping[str, Any], cover: Mapping[str, Any], calibrated: Mapping[str, Any] | None,
+         calibration: BandCalibration | None, diversity: Mapping[str, float] | None,
+         wall: float | None) -> dict[str, Any]:
     frames = slice(1, None)  # frame 0 is the template for both models
     k2 = cover["ks"].index(2.0)
+    per_group = {f"dose_rho_{g}": rho["per_group"].get(g) for g in DOSE_GROUPS}
     return {
         "sequence_frechet": gen["sequence_frechet"], "fid": gen["fid"], "fid_per_frame": gen["fid_per_frame"],
         "kid": gen["kid_mean"], "kid_std": gen["kid_std"], "is": gen["is_mean"], "is_std": gen["is_std"],
         "ssim": float(np.mean(ssim["ssim_mean"][frames])), "ssim_std": float(np.mean(ssim["ssim_std"][frames])),
         "ssim_per_frame": ssim["ssim_mean"],
         "template_ssim": float(np.mean(ssim["template_ssim_mean"][frames])),
-        "topology_error_rate": topo, "folding_fraction": folding, "dose_rho": rho,
+        "topology_error_rate": topo, "folding_fraction": folding, "dose_rho": rho["pooled"], **per_group,
         "band_coverage_2sd": cover["coverage"][k2], "band_coverage": cover,
+        "band_coverage_2sd_calibrated": calibrated["coverage"][k2] if calibrated else None,
+        "band_coverage_calibrated": calibrated, "band_calibration": calibration.to_dict() if calibration else None,
+        "diversity_ratio": diversity["ratio"] if diversity else None, "diversity": diversity,
         "train_wall_time_s": wall,
     }
 
@@ -479,6 +542,8 @@ def run_table1(
         logger.info("%s: sampled %d x %d sequences of each model; scoring", name, n, k_s)
         real_feats = sequence_features(truth, extractor)
         mask = _masks(src, task, spec["foreground_threshold"])[:, None]
+        calibrations = _calibrations(samplers, datalist, task, metric, num_steps, reg, settings, spec, out, name,
+                                     device, seed, use_cov) if k_s >= 2 else {}
         win = min(7, *src.shape[2:])
         rows: dict[str, Any] = {}
         for model, frames in generated.items():
@@ -497,8 +562,12 @@ def run_table1(
                             int(settings["dose_templates"]), int(settings["dose_samples"]),
                             spec["foreground_threshold"])
             cover = band_coverage(frames, truth, mask=mask) if k_s >= 2 else {"ks": [2.0], "coverage": [float("nan")]}
+            cal = calibrations.get(model)
+            calibrated = band_coverage(frames, truth, mask=mask, calibration=cal) if cal is not None else None
+            diversity = (sample_diversity(frames[:, :, 1:], truth[:, 1:], mask[:, None].bool())
+                         if k_s >= 2 else None)
             wall = igg_info["wall_time_s"] if model == "IGG" else vdms[model][1].get("wall_time_s")
-            rows[model] = _row(g, s, topo, folding, rho, cover, wall)
+            rows[model] = _row(g, s, topo, folding, rho, cover, calibrated, cal, diversity, wall)
         # identities of the metrics on this data: a set against itself (FID ~ 0, KID ~ 0 up to its unbiasedness);
         # the true sequences keep the template's topology (the masks' tolerance is right) and the image-based dose
         # measure follows the true change
@@ -520,8 +589,11 @@ def run_table1(
         _figure(out / f"fig3_{name}.png", name, truth[0].cpu(), generated["IGG"][0, 0].cpu(), res.detjac[0].cpu(),
                 {m: generated[m][0, 0].cpu() for m in vdms})
         if k_s >= 2:
-            plot_band_reliability({m: rows[m]["band_coverage"] for m in rows}, out / f"band_reliability_{name}.png",
-                                  title=f"{name}: coverage of mean ± kσ")
+            curves = {m: rows[m]["band_coverage"] for m in rows}
+            curves.update({f"{m}, calibrated": rows[m]["band_coverage_calibrated"] for m in rows
+                           if rows[m]["band_coverage_calibrated"] is not None})
+            plot_band_reliability(curves, out / f"band_reliability_{name}.png",
+                                  title=f"{name}: coverage of mean ± kσ (raw; calibrated on validation)")
     write_table1(table, out)
     return table
 

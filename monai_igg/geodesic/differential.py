@@ -86,11 +86,16 @@ def jacobian_determinant(ddf: torch.Tensor) -> torch.Tensor:
 
     Values <= 0 mark folding; ``log`` of it is the local log volume change.
 
+    Like the other operators here, NaN / Inf in ``ddf`` propagate to the result unchecked: it also runs
+    inside the geodesic solvers, where a check per call would cost a pass over the field. Figures computed
+    from it, such as :func:`monai_igg.metrics.folding_fraction`, refuse a non-finite result, since
+    ``NaN <= 0`` is False.
+
     Args:
         ddf: displacement ``(B, D, *S)`` in voxels, MONAI ``Warp`` convention.
 
     Returns:
-        tensor ``(B, 1, *S)``.
+        tensor ``(B, 1, *S)``; non-finite where ``ddf`` is non-finite nearby.
 
     Raises:
         ValueError: if ``ddf`` is not a ``(B, D, *S)`` field with ``D == len(S)`` in {2, 3}.

@@ -397,8 +397,10 @@ def register(
         NonFiniteError: (a ``ValueError``) ``1 / sigma^2`` overflows the dtype (``parameter ==
             "sigma"``), or the energy or its gradient became NaN / Inf: at the starting point, ``sigma``
             is too small or the images too large (or ``v0_init`` does not shoot, ``parameter ==
-            "v0_init"``); after Adam steps, ``lr`` is too large (``parameter == "lr"``, v0 grew beyond
-            the image) or the time grid too coarse for the iterate (``parameter == "num_steps"``).
+            "v0_init"``, or the metric's ``alpha`` / ``gamma`` is so large or small that its symbol leaves the
+            dtype, ``parameter == "alpha"`` / ``"gamma"``); after Adam steps, ``lr`` is too large (``parameter ==
+            "lr"``, v0 grew beyond the image) or the time grid too coarse for the iterate (``parameter ==
+            "num_steps"``).
             L-BFGS backtracks from such trial points instead.
 
     Warns:
@@ -487,14 +489,39 @@ def register(
         v0 = torch.zeros(vshape, dtype=dtype, device=source.device)
     auto_metric = metric is None
     fine_metric = default_metric(spatial) if auto_metric else metric
-    state = {"num_steps": num_steps or MIN_STEPS, "v_max": 0.0}
+    state = {"num_steps": num_steps or MIN_STEPS, "v_max": 0.0, "zero_start": True}
+
+    def metric_range() -> tuple[str, str] | None:
+        """(why, the argument to change) when the metric's symbol leaves ``dtype`` on this grid, else None."""
+        sym = fine_metric.symbol(spatial, 1.0, dtype=torch.float64)  # exact: the float64 pow of the base symbol
+        lo, hi = float(sym.min()), float(sym.max())
+        if hi > finfo.max:  # the largest entry is (alpha * 4 D + gamma)^power: alpha dominates it
+            return f"reaches {hi:.3g}, beyond the largest {dtype} {finfo.max:.3g}", "alpha"
+        if lo < finfo.tiny:  # the smallest entry is gamma^power, at frequency 0
+            return f"falls to {lo:.3g}, below the smallest normal {dtype} {finfo.tiny:.3g} (K overflows)", "gamma"
+        return None
 
     def diverged(err: Diverged, level_steps: str) -> NonFiniteError:
         iteration, what = err.iteration, err.what
         if iteration == 0 and what == "geodesic":
-            # A zero v0 always shoots finitely: at the starting point only `v0_init` can fail.
+            # A zero v0 shoots finitely under a metric representable in `dtype`: what failed is the metric (an
+            # extreme alpha) or, from a non-zero start, that start; a message naming `v0_init` when none was
+            # given would send the user after the wrong argument.
+            bad_metric = metric_range()
+            if bad_metric is not None or state["zero_start"]:
+                m = fine_metric
+                why, name = bad_metric or ("leaves its range", "alpha")
+                return NonFiniteError(
+                    f"non-finite geodesic at iteration 0{' from v0 = 0' if state['zero_start'] else ''}: the "
+                    f"metric's `alpha`={m.alpha:g} (gamma={m.gamma:g}, power={m.power:g}) is out of range for "
+                    f"{dtype}: the symbol of L = (-alpha Lap + gamma)^power on the grid {spatial} {why}; use a "
+                    f"`{name}` of moderate size (the paper's FluidMetric(alpha=3, gamma=1, power=3), or "
+                    f"metric=None for the size rule).",
+                    parameter=name,
+                )
+            start = "`v0_init`" if v0_init is not None else "the starting v0 (carried from the previous level)"
             return NonFiniteError(
-                f"non-finite geodesic at iteration 0: `v0_init` is too large or too rough for "
+                f"non-finite geodesic at iteration 0: {start} is too large or too rough for "
                 f"`num_steps`={level_steps}.",
                 parameter="v0_init",
             )
@@ -534,6 +561,7 @@ def register(
 
     def optimise(v_start: torch.Tensor, lvl_metric: FluidMetric, shape: tuple, src, tgt, factor: float):
         """One level: returns (v0, trace, modes)."""
+        state["zero_start"] = not bool(v_start.any())
         # "flash" where the band pays, full-resolution RK4 (the same model) where it does not
         band_modes, lvl_method = _level_band(method, requested_modes, lvl_metric, shape)
         cfl = level_courant(lvl_method, factor)

@@ -1,7 +1,7 @@
 """Metrics: geodesic errors per time step, topology (DetJac, folding, Betti numbers), FID / KID / IS, sequence
 distances (offline Fréchet sequence distance, FVD with user I3D weights), SSIM and band calibration."""
 
-from .calibration import band_coverage, nominal_coverage, plot_band_reliability
+from .calibration import BandCalibration, band_coverage, nominal_coverage, plot_band_reliability, student_band_factor
 from .fvd import FVD
 from .generative import (
     central_slices,
@@ -35,6 +35,8 @@ from .ssim import ssim_per_frame
 from .topology import TOPOLOGY_METRICS, TopologyMetric, detjac, detjac_min, folding_fraction
 
 __all__ = [
+    "BandCalibration",
+    "student_band_factor",
     "GEODESIC_ERRORS",
     "GeodesicErrorMetric",
     "deformation_error",

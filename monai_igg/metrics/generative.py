@@ -48,6 +48,15 @@ def _check_features(x: torch.Tensor, name: str, min_samples: int = 2) -> torch.T
         raise ValueError(f"{name} must have shape (N, F), got {shape}.")
     if x.shape[0] < min_samples:
         raise ValueError(f"{name} needs at least {min_samples} samples, got shape {tuple(x.shape)}.")
+    if x.is_complex():
+        raise TypeError(f"{name} must be real, got dtype {x.dtype}.")
+    # a NaN or Inf feature makes every mean and covariance non-finite: the matrix square root then fails deep
+    # in scipy, and KID / IS would come out as NaN; name the input instead
+    if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+        bad = int((~torch.isfinite(x)).sum())
+        raise ValueError(
+            f"{name} must be finite, got {bad} NaN or Inf values of {x.numel()}, shape {tuple(x.shape)}."
+        )
     return x
 
 
@@ -85,7 +94,9 @@ def fid(real_features: torch.Tensor, fake_features: torch.Tensor, method: str = 
         0-dim float64 tensor; ``0`` for identical sets (up to round-off).
 
     Raises:
-        ValueError: malformed inputs, fewer than 2 samples, different feature sizes, unknown ``method``.
+        ValueError: malformed inputs, fewer than 2 samples, NaN or Inf features, different feature sizes,
+            unknown ``method``.
+        TypeError: complex features.
     """
     _check_pair(real_features, fake_features)
     if method not in ("auto", "monai", "low_rank"):
@@ -138,7 +149,9 @@ def kid(
         ``(mean, std)`` over the subsets, 0-dim float64 tensors (std is 0 for one subset).
 
     Raises:
-        ValueError: malformed inputs or non-positive ``num_subsets`` / ``subset_size`` / ``degree``.
+        ValueError: malformed inputs, NaN or Inf features, or non-positive ``num_subsets`` / ``subset_size`` /
+            ``degree``.
+        TypeError: complex features.
     """
     _check_pair(real_features, fake_features)
     for name, value in (("num_subsets", num_subsets), ("subset_size", subset_size), ("degree", degree)):
@@ -172,7 +185,8 @@ def inception_score(logits: torch.Tensor, num_splits: int = 10) -> tuple[torch.T
         ``num_classes`` for confident, evenly spread classes.
 
     Raises:
-        ValueError: malformed ``logits`` or ``num_splits`` not in ``[1, N]``.
+        ValueError: malformed ``logits``, NaN or Inf logits, or ``num_splits`` not in ``[1, N]``.
+        TypeError: complex ``logits``.
     """
     _check_features(logits, "logits", min_samples=1)
     if not isinstance(num_splits, int) or not 1 <= num_splits <= logits.shape[0]:
@@ -224,7 +238,7 @@ def sequence_frechet_distance(real_features: torch.Tensor, fake_features: torch.
         0-dim float64 tensor.
 
     Raises:
-        ValueError: malformed inputs or mismatched ``T+1`` / ``F``.
+        ValueError: malformed inputs, mismatched ``T+1`` / ``F``, or NaN or Inf features.
     """
     _check_sequence_features(real_features, "real_features")
     _check_sequence_features(fake_features, "fake_features")

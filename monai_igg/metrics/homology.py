@@ -37,12 +37,30 @@ __all__ = ["betti_numbers", "persistent_betti_numbers", "frame_betti_numbers", "
 _CONNECTIVITY = ("full", "face")
 
 
+def _check_cells(arr: np.ndarray, name: str) -> None:
+    """Refuse the grids gudhi cannot score: no voxel, or a NaN voxel.
+
+    gudhi's cubical complex dereferences the first cell without a size check, so a grid with an empty axis
+    kills the process (SIGSEGV) instead of raising; a NaN voxel is neither foreground nor background (as a
+    filtration value it compares false with every level), so the Betti numbers would be those of an arbitrary
+    mask.
+    """
+    if arr.size == 0:
+        raise ValueError(f"{name} must have at least one voxel on every axis, got shape {arr.shape}.")
+    if arr.dtype.kind == "f" and np.isnan(arr).any():
+        raise ValueError(
+            f"{name} must not contain NaN (neither foreground nor background), got {int(np.isnan(arr).sum())} "
+            f"NaN of {arr.size} voxels, shape {arr.shape}."
+        )
+
+
 def _as_numpy_mask(mask, name: str) -> np.ndarray:
     if isinstance(mask, torch.Tensor):
         mask = mask.detach().cpu().numpy()
     arr = np.asarray(mask)
     if arr.ndim not in (2, 3):
         raise ValueError(f"{name} must be a 2D or 3D mask, got shape {arr.shape}.")
+    _check_cells(arr, name)
     return arr != 0
 
 
@@ -54,10 +72,11 @@ def betti_numbers(mask, connectivity: str = "full") -> tuple[int, ...]:
         connectivity: ``"full"`` (8 / 26) or ``"face"`` (4 / 6) foreground connectivity.
 
     Returns:
-        ``(b0, b1)`` in 2D, ``(b0, b1, b2)`` in 3D; all zero for an empty mask.
+        ``(b0, b1)`` in 2D, ``(b0, b1, b2)`` in 3D; all zero for a mask without foreground.
 
     Raises:
-        ValueError: a mask that is not 2D or 3D, or an unknown ``connectivity``.
+        ValueError: a mask that is not 2D or 3D, has no voxel (an axis of size 0) or holds NaN, or an unknown
+            ``connectivity``.
         ModuleNotFoundError: gudhi is not installed (``pip install monai-igg[metrics]``).
     """
     if connectivity not in _CONNECTIVITY:
@@ -101,8 +120,9 @@ def persistent_betti_numbers(image, threshold: float, tolerance: float = 0.0,
         ``(b0, b1)`` in 2D, ``(b0, b1, b2)`` in 3D.
 
     Raises:
-        ValueError: an image that is not 2D or 3D, a negative or non-finite ``tolerance``, an unknown
-            ``connectivity``.
+        ValueError: an image that is not 2D or 3D, has no voxel (an axis of size 0) or holds NaN, a negative or
+            non-finite ``tolerance``, an unknown ``connectivity``.
+        TypeError: a complex image.
         ModuleNotFoundError: gudhi is not installed.
     """
     if connectivity not in _CONNECTIVITY:
@@ -112,6 +132,9 @@ def persistent_betti_numbers(image, threshold: float, tolerance: float = 0.0,
     arr = image.detach().cpu().numpy() if isinstance(image, torch.Tensor) else np.asarray(image)
     if arr.ndim not in (2, 3):
         raise ValueError(f"image must be 2D or 3D, got shape {arr.shape}.")
+    if np.iscomplexobj(arr):  # the float64 cast below would drop the imaginary part without a word
+        raise TypeError(f"image must be real, got dtype {arr.dtype}.")
+    _check_cells(arr, "image")
     gudhi = _gudhi()
     filtration = -arr.astype(np.float64)  # super-level sets of the image are sub-level sets of its negative
     if connectivity == "full":
@@ -146,7 +169,8 @@ def frame_betti_numbers(frame_masks, spatial_dims: int, connectivity: str = "ful
         integer array ``(..., spatial_dims)``.
 
     Raises:
-        ValueError: bad ``spatial_dims`` or too few axes.
+        ValueError: bad ``spatial_dims`` or too few axes, or a frame without voxels or with NaN (see
+            :func:`betti_numbers`).
     """
     if spatial_dims not in (2, 3):
         raise ValueError(f"spatial_dims must be 2 or 3, got {spatial_dims!r}.")
@@ -179,7 +203,7 @@ def topology_error_rate(frame_masks, template_mask, connectivity: str = "full", 
         a float in [0, 1].
 
     Raises:
-        ValueError: spatial shapes differ, or no frame is given.
+        ValueError: spatial shapes differ, no frame is given, or a mask or image without voxels or with NaN.
     """
     template = (_as_numpy_mask(template_mask, "template_mask") if threshold is None
                 else np.asarray(template_mask.detach().cpu().numpy() if isinstance(template_mask, torch.Tensor)
@@ -214,6 +238,10 @@ class TopologyErrorMetric(CumulativeIterationMetric):
         connectivity: see :func:`betti_numbers`.
         reduction: MONAI ``MetricReduction`` for :meth:`aggregate`.
         get_not_nans: also return the count of non-NaN values.
+
+    Raises:
+        ValueError: a non-finite or negative ``tolerance`` or an unknown ``connectivity``; when called, shapes
+            that do not match, or NaN in ``y_pred`` or ``y``.
     """
 
     def __init__(
@@ -248,6 +276,12 @@ class TopologyErrorMetric(CumulativeIterationMetric):
                 f"y_pred must have shape (B, T+1, 1, *S) or (B, T+1, *S) matching y {tuple(y.shape)}, "
                 f"got {tuple(y_pred.shape)}."
             )
+        for name, x in (("y_pred", frames), ("y", y)):
+            # ``x > threshold`` is False at NaN: a NaN frame would be scored as background instead of refused
+            if x.is_floating_point() and bool(torch.isnan(x).any()):
+                raise ValueError(
+                    f"{name} must not contain NaN, got {int(torch.isnan(x).sum())} NaN values, shape {tuple(x.shape)}."
+                )
         dims = len(spatial)
         if self.tolerance > 0:
             kw = {"threshold": self.threshold, "tolerance": self.tolerance}

@@ -37,7 +37,7 @@ def ssim_per_frame(
         (mean and std over the ``N`` pairs); ``ssim`` / ``template_ssim``: means over pairs and frames.
 
     Raises:
-        ValueError: mismatched shapes or spatial sizes smaller than ``win_size``.
+        ValueError: mismatched shapes, no sequence, frame or channel, or spatial sizes smaller than ``win_size``.
     """
     for name, x in (("fake", fake), ("truth", truth)):
         if not isinstance(x, torch.Tensor) or x.ndim not in (5, 6):
@@ -46,6 +46,10 @@ def ssim_per_frame(
     if fake.shape != truth.shape:
         raise ValueError(f"fake and truth must have the same shape, got {tuple(fake.shape)} and {tuple(truth.shape)}.")
     n, t = fake.shape[:2]
+    if n == 0 or t == 0 or fake.shape[2] == 0:  # MONAI's SSIM of no image fails later in a reshape
+        raise ValueError(
+            f"fake and truth need at least one sequence (N), frame (T+1) and channel (C), got {tuple(fake.shape)}."
+        )
     if not isinstance(template, torch.Tensor) or template.shape != (n, *fake.shape[2:]):
         shape = tuple(template.shape) if isinstance(template, torch.Tensor) else type(template).__name__
         raise ValueError(f"template must have shape {(n, *fake.shape[2:])} (N, C, *S), got {shape}.")

@@ -4,6 +4,9 @@ A diffeomorphism has ``det D phi > 0`` everywhere; voxels with ``det <= 0`` are 
 is locally not invertible there). Determinants use the periodic central differences of
 :func:`monai_igg.geodesic.jacobian_determinant`, consistent with the rest of the package.
 Functions accept a single displacement ``(B, D, *S)`` or a sequence ``(B, T+1, D, *S)``.
+
+A non-finite determinant is refused (``ValueError``), never scored: ``NaN <= 0`` is False, so a NaN
+displacement would otherwise count as unfolded everywhere, and its minimum would be a NaN figure.
 """
 
 from __future__ import annotations
@@ -39,6 +42,26 @@ def _is_sequence(ddf: torch.Tensor, sequence: bool | None) -> bool:
     return bool(sequence)
 
 
+def _check_finite_det(det: torch.Tensor, ddf: torch.Tensor) -> torch.Tensor:
+    """Return ``det`` if it is finite, else raise naming the cause (non-finite ``ddf`` or an overflow).
+
+    The determinant is checked, not ``ddf``: it is the smaller tensor (one value per voxel, not ``D``), and it
+    also catches a finite ``ddf`` so large that the products overflow. Only the error path looks at ``ddf``.
+    """
+    if bool(torch.isfinite(det).all()):
+        return det
+    bad = int((~torch.isfinite(ddf)).sum())
+    if bad:
+        raise ValueError(
+            f"ddf must be finite, got {bad} NaN or Inf values of {ddf.numel()}, shape {tuple(ddf.shape)}: the "
+            "Jacobian determinant of a non-finite displacement is neither folded nor unfolded."
+        )
+    raise ValueError(
+        f"the Jacobian determinant of ddf overflows {ddf.dtype} (max |ddf| = {float(ddf.abs().max()):.3g} "
+        f"voxels), shape {tuple(ddf.shape)}: pass the displacement in voxels, or in float64."
+    )
+
+
 def detjac(ddf: torch.Tensor, sequence: bool | None = None) -> torch.Tensor:
     """Jacobian determinant of ``id + ddf`` for a field or a sequence of fields.
 
@@ -47,15 +70,17 @@ def detjac(ddf: torch.Tensor, sequence: bool | None = None) -> torch.Tensor:
         sequence: force the layout (needed only when a shape fits both, e.g. ``(B, 3, 2, H, W)``).
 
     Returns:
-        ``(B, 1, *S)`` or ``(B, T+1, *S)``.
+        ``(B, 1, *S)`` or ``(B, T+1, *S)``, finite.
 
     Raises:
-        ValueError: if ``ddf`` is neither layout (``D`` must equal the number of spatial axes).
+        ValueError: if ``ddf`` is neither layout (``D`` must equal the number of spatial axes), holds NaN or
+            Inf, or is so large that its determinant overflows.
     """
     if not _is_sequence(ddf, sequence):
-        return jacobian_determinant(ddf)
+        return _check_finite_det(jacobian_determinant(ddf), ddf)
     b, t = ddf.shape[:2]
-    return jacobian_determinant(ddf.reshape(b * t, *ddf.shape[2:])).reshape(b, t, *ddf.shape[3:])
+    det = jacobian_determinant(ddf.reshape(b * t, *ddf.shape[2:])).reshape(b, t, *ddf.shape[3:])
+    return _check_finite_det(det, ddf)
 
 
 def detjac_min(ddf: torch.Tensor, sequence: bool | None = None) -> torch.Tensor:
@@ -67,6 +92,9 @@ def detjac_min(ddf: torch.Tensor, sequence: bool | None = None) -> torch.Tensor:
 
     Returns:
         ``(B, 1)`` or ``(B, T+1)``; values <= 0 mean folding.
+
+    Raises:
+        ValueError: as :func:`detjac` (a bad layout, NaN or Inf in ``ddf``).
     """
     return detjac(ddf, sequence).flatten(2).amin(-1)
 
@@ -81,7 +109,12 @@ def folding_fraction(ddf: torch.Tensor, threshold: float = 0.0, sequence: bool |
 
     Returns:
         ``(B, 1)`` or ``(B, T+1)`` in [0, 1].
+
+    Raises:
+        ValueError: as :func:`detjac` (a bad layout, NaN or Inf in ``ddf``), or a NaN ``threshold``.
     """
+    if threshold != threshold:  # NaN: every comparison is False, so nothing would count as folded
+        raise ValueError(f"threshold must be a number, got {threshold!r}.")
     return (detjac(ddf, sequence).flatten(2) <= threshold).to(ddf.dtype).mean(-1)
 
 
@@ -100,7 +133,8 @@ class TopologyMetric(CumulativeIterationMetric):
         get_not_nans: also return the count of non-NaN values.
 
     Raises:
-        ValueError: unknown ``kind``.
+        ValueError: unknown ``kind``; when called, a ``y_pred`` that :func:`detjac` refuses (bad layout,
+            NaN or Inf).
     """
 
     def __init__(

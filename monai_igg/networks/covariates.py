@@ -9,7 +9,9 @@ categories. Everything that turns covariates into numbers reads the specs from h
   is still usable, and a model built with ``covariates=None`` has no covariate tokens at all;
 - :func:`covariates_to_tensor`: any accepted form -> ``(B, K)`` (category indices, NaN = missing);
 - :func:`covariate_specs` / :func:`covariate_keys`: the specs and keys of a task (``"brain"``, ``"plant"``),
-  used by the datasets (:func:`monai_igg.data.encode_covariates`), the bundles and the inference glue.
+  used by the datasets (:func:`monai_igg.data.encode_covariates`), the bundles and the inference glue;
+- :data:`COVARIATE_BOUNDS` / :func:`check_covariate`: the physically plausible range of the ages and intervals,
+  the one place the datalist reader, the OASIS converter, the instruction parser and the sampler take it from.
 """
 
 from __future__ import annotations
@@ -31,7 +33,71 @@ __all__ = [
     "PLANT_COVARIATES",
     "covariate_specs",
     "covariate_keys",
+    "MAX_AGE_YEARS",
+    "MAX_INTERVAL_YEARS",
+    "HOURS_PER_YEAR",
+    "COVARIATE_BOUNDS",
+    "check_covariate",
 ]
+
+# --------------------------------------------------------------------------------------------------
+# plausible values
+# --------------------------------------------------------------------------------------------------
+#: the oldest plausible age: no person has been documented beyond about 122 years.
+MAX_AGE_YEARS = 130.0
+#: the longest plausible interval between two scans of one subject: no follow-up outlasts a lifespan.
+MAX_INTERVAL_YEARS = MAX_AGE_YEARS
+HOURS_PER_YEAR = 24.0 * 365.25
+#: ``name -> (minimum, maximum, unit)`` of the continuous covariates whose values have a physical meaning;
+#: the datalist reader, the OASIS converter, the instruction parser, :func:`covariates_to_tensor` and the
+#: sampler all check against this table, so that an impossible age or interval is refused where it enters.
+COVARIATE_BOUNDS: dict[str, tuple[float, float, str]] = {
+    "age": (0.0, MAX_AGE_YEARS, "years"),
+    "interval_years": (0.0, MAX_INTERVAL_YEARS, "years"),
+    "interval_hours": (0.0, MAX_INTERVAL_YEARS * HOURS_PER_YEAR, "hours"),
+}
+
+
+def _expected(name: str) -> str:
+    if name not in COVARIATE_BOUNDS:
+        return "finite"
+    lo, hi, unit = COVARIATE_BOUNDS[name]
+    extra = f" ({hi / HOURS_PER_YEAR:g} years)" if unit == "hours" else ""
+    return f">= {lo:g} and <= {hi:g} {unit}{extra}"
+
+
+def check_covariate(name: str, value: Any, where: str = "covariate ") -> float:
+    """Return a given (not missing) covariate value as a float, refusing what cannot be a value of ``name``.
+
+    A bool is not a number here (``True`` would silently be an age of 1); a covariate listed in
+    :data:`COVARIATE_BOUNDS` must lie in its range, any other must be finite.
+
+    Args:
+        name: the covariate's key, e.g. ``"age"``.
+        value: a number, a numeric string or a 0-d tensor / array.
+        where: the start of the message (the file and entry, or ``"covariate "``).
+
+    Returns:
+        the value as a float.
+
+    Raises:
+        ValueError: a bool, not a number, NaN / inf, or outside the covariate's range; the message names
+            ``name``, the range and the value given.
+    """
+    if isinstance(value, torch.Tensor) and value.numel() == 1:
+        value = value.item()
+    elif isinstance(value, (np.ndarray, np.generic)) and value.size == 1:
+        value = value.item()
+    if isinstance(value, bool):
+        raise ValueError(f"{where}{name!r} must be a number, got {value!r} (a bool is not a number).")
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}{name!r} must be a number, got {value!r}.") from None
+    lo, hi, _ = COVARIATE_BOUNDS.get(name, (-math.inf, math.inf, ""))
+    if not (math.isfinite(x) and lo <= x <= hi):
+        raise ValueError(f"{where}{name!r} must be {_expected(name)}, got {value!r}.")
+    return x
 
 
 # --------------------------------------------------------------------------------------------------
@@ -73,7 +139,12 @@ class CovariateSpec:
         return spec if isinstance(spec, CovariateSpec) else cls(**dict(spec))
 
     def encode_value(self, value: Any) -> float:
-        """A raw value -> float (category index for a categorical); ``None`` / NaN -> NaN (missing)."""
+        """A raw value -> float (category index for a categorical); ``None`` / NaN -> NaN (missing).
+
+        Raises:
+            ValueError: an unknown category or index, a bool, or a continuous value that is not a number, is
+                infinite or lies outside its range in :data:`COVARIATE_BOUNDS` (see :func:`check_covariate`).
+        """
         if value is None:
             return math.nan
         if isinstance(value, torch.Tensor):
@@ -81,6 +152,8 @@ class CovariateSpec:
         if isinstance(value, np.generic):
             value = value.item()
         if self.kind == "categorical":
+            if isinstance(value, bool):  # True would silently be index 1, the second category
+                raise ValueError(f"covariate {self.name!r}: got {value!r}; a bool is not a category (nor its index).")
             if isinstance(value, str):
                 if value.strip() == "":
                     return math.nan
@@ -102,10 +175,13 @@ class CovariateSpec:
             if value.strip() == "":
                 return math.nan
             try:
-                return float(value)
+                if math.isnan(float(value)):
+                    return math.nan
             except ValueError as err:
                 raise ValueError(f"covariate {self.name!r}: {value!r} is not a number.") from err
-        return float(value)
+        elif isinstance(value, float) and math.isnan(value):
+            return math.nan
+        return check_covariate(self.name, value)  # refuses a bool, inf and values outside COVARIATE_BOUNDS
 
 
 #: interval (years), age (years), sex, diagnosis — the brain covariates of the data issue.
@@ -151,8 +227,12 @@ def covariates_to_tensor(specs: Sequence[CovariateSpec | Mapping[str, Any]], cov
             mapping ``name -> values (B,)`` or scalar, or a sequence of ``B`` mappings.
         batch_size: B.
 
+    Returns:
+        ``(batch_size, len(specs))`` float32 tensor on ``device``.
+
     Raises:
-        ValueError: wrong shape, wrong batch length, unknown category, or an unknown key.
+        ValueError: wrong shape, wrong batch length, unknown category, an unknown key, a bool, or a value
+            outside the range of :data:`COVARIATE_BOUNDS` (an age of 300, an interval of -2 or inf).
     """
     specs = [CovariateSpec.from_any(x) for x in specs]
     k = len(specs)
@@ -167,13 +247,21 @@ def covariates_to_tensor(specs: Sequence[CovariateSpec | Mapping[str, Any]], cov
                 f"covariates tensor must be (B, K) = ({batch_size}, {k}) in the order "
                 f"{[s.name for s in specs]}, got shape {tuple(t.shape)}."
             )
+        if covariates.dtype in (torch.bool, np.dtype(bool)):
+            raise ValueError("covariates tensor is boolean; give numbers (category indices, ages, intervals).")
         t = t.expand(batch_size, -1).clone()
         for j, s in enumerate(specs):
+            col = t[:, j]
             if s.kind == "categorical":
-                col = t[:, j]
                 bad = ~torch.isnan(col) & ((col != col.round()) | (col < 0) | (col >= len(s.categories)))
                 if bad.any():
                     raise ValueError(f"covariate {s.name!r}: indices outside 0..{len(s.categories) - 1}.")
+            else:
+                given = col[~torch.isnan(col)]  # NaN = missing
+                lo, hi, _ = COVARIATE_BOUNDS.get(s.name, (-math.inf, math.inf, ""))
+                bad = given[~torch.isfinite(given) | (given < lo) | (given > hi)]
+                if bad.numel():
+                    check_covariate(s.name, float(bad[0]))  # raises, naming the first bad value
         return t
     if isinstance(covariates, Mapping):
         known = {s.name for s in specs} | {a for s in specs for a in s.aliases}

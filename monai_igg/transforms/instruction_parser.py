@@ -40,7 +40,16 @@ A quantity is *cued* when it is preceded by ``after``, ``in``, ``over``, ``withi
 and ignored; otherwise an uncued quantity (``"4 years"``) is the interval, except, in the brain task,
 one of more than 30 years (most likely an age written as ``"75 years"``: write ``"75-year-old"``).
 Ranges (``"2-3 years"``, ``"2 to 3 years"``), backward intervals (``"2 years ago"`` / ``earlier`` /
-``before``), negative numbers and two different intervals are reported and left out.
+``before``) and two different intervals are reported and left out.
+
+**Impossible values** are an error (``ValueError`` naming the phrase, the covariate, its range and the value):
+an age outside ``[0, 130]`` years or written with a minus sign (``"a -5-year-old man"``), a negative interval
+(``"-2 years later"``), an interval that is not finite (``"1e999 years"``) or longer than a lifespan (130
+years); the ranges are :data:`~monai_igg.networks.covariates.COVARIATE_BOUNDS`.
+
+**Length.** Whitespace runs (spaces, tabs, line breaks) count as one space, so padding and line breaks never
+change what is read, and the text, so collapsed, may hold at most :data:`MAX_INSTRUCTION_CHARS` characters:
+an instruction is a sentence or two, and the bound keeps the time to read one small whatever is typed.
 
 **Diagnosis** (brain task; the label must be in ``diagnosis_labels``): AD: ``Alzheimer's disease``,
 ``Alzheimer's``, ``Alzheimer disease``, ``alzheimers``, ``Alzheimer's dementia``, ``AD dementia``,
@@ -83,10 +92,12 @@ from monai.config import KeysCollection
 from monai.transforms import MapTransform, Transform
 
 from ..data.datalist import DEFAULT_DIAGNOSES, DEFAULT_DIAGNOSIS_ALIASES, normalise_diagnosis
+from ..networks.covariates import check_covariate
 from .text import _is_missing, _scalar
 
 __all__ = [
     "INSTRUCTION_COVARIATES",
+    "MAX_INSTRUCTION_CHARS",
     "parse_instruction",
     "merge_covariates",
     "ParseInstruction",
@@ -98,6 +109,9 @@ INSTRUCTION_COVARIATES: dict[str, tuple[str, ...]] = {
     "brain": ("age", "sex", "diagnosis", "interval_years"),
     "plant": ("interval_hours",),
 }
+#: the longest instruction read, in characters after whitespace runs are collapsed (see the module docstring).
+MAX_INSTRUCTION_CHARS = 2000
+_WHITESPACE = re.compile(r"\s+")
 
 # ----------------------------------------------------------------------------------------------
 # vocabulary
@@ -140,13 +154,18 @@ _HALF = r"and[\s-]+a[\s-]+half"
 _PLUS = r"(?P<plus>\+\s*)?"
 
 _I = re.IGNORECASE
+# a minus sign right before an age's number ("a -5-year-old") is captured, so that it is refused, not dropped
+_NEG = r"(?P<neg>(?<![\w.-])-)?"
 _AGE_PATTERNS = tuple(
     re.compile(p, _I)
     for p in (
-        rf"(?P<num>{_NUM})[\s-]*{_UNIT}[\s-]*old\b",  # 75-year-old, 75 years old, 75-yr-old
-        rf"(?P<num>{_NUM})[\s-]*(?:y/o|y\.o\.?|yo)(?![a-z])",  # 75 yo, 75 y/o, 75 y.o.
-        rf"(?P<num>{_NUM})[\s-]*(?:{_UNIT})?[\s-]*of[\s-]+age\b",  # 75 years of age
-        rf"\b(?:aged?|age[\s-]+of)[\s:=]*(?P<num>{_NUM})(?:[\s-]*{_UNIT}(?:[\s-]*old\b)?)?",  # aged 75 (years)
+        rf"{_NEG}(?P<num>{_NUM})[\s-]*{_UNIT}[\s-]*old\b",  # 75-year-old, 75 years old, 75-yr-old
+        rf"{_NEG}(?P<num>{_NUM})[\s-]*(?:y/o|y\.o\.?|yo)(?![a-z])",  # 75 yo, 75 y/o, 75 y.o.
+        # one separator run before "of": two adjacent optional runs ("[\s-]*(?:unit)?[\s-]*") backtrack
+        # quadratically over a long run of spaces / hyphens
+        rf"{_NEG}(?P<num>{_NUM})[\s-]*(?:{_UNIT}[\s-]*)?of[\s-]+age\b",  # 75 years of age
+        rf"\b(?:aged?|age[\s-]+of)[\s:=]*(?:(?<=[\s:=])(?P<neg>-))?(?P<num>{_NUM})"
+        rf"(?:[\s-]*{_UNIT}(?:[\s-]*old\b)?)?",  # aged 75 (years)
     )
 )
 _RANGE = re.compile(rf"(?P<num>{_NUM})\s*(?:-|–|to|or)\s*(?P<num2>{_NUM})[\s-]*{_UNIT}", _I)
@@ -282,18 +301,37 @@ def _diagnosis_label(phrase: str, canonical: str, labels: tuple[str, ...]) -> st
     return None
 
 
+def _where(scan: _Scan, phrase: str, what: str) -> str:
+    return f"parse_instruction: in {scan.text!r}, {phrase!r} is not {what}: "
+
+
 def _read_ages(scan: _Scan) -> tuple[list[float], list[str]]:
+    """Ages stated in the text, in years.
+
+    Raises:
+        ValueError: an age outside its range (``COVARIATE_BOUNDS``), a negative one included.
+    """
     values, phrases = [], []
     for pattern in _AGE_PATTERNS:
         for m in scan.take(pattern):
             unit = _unit(m) or "year"
             # an age in months / weeks still goes to years: the covariate is in years
-            values.append(_convert(_number(m.group("num")), unit, "brain"))
-            phrases.append(_fragment(m))
+            age = _convert(_number(m.group("num")), unit, "brain")
+            phrase = _fragment(m)
+            where = _where(scan, phrase, "a possible age")
+            values.append(check_covariate("age", -age if m.group("neg") else age, where))
+            phrases.append(phrase)
     return values, phrases
 
 
 def _read_intervals(scan: _Scan, task: str, notes: list[str]) -> float | None:
+    """The interval of the text in the task's unit, or None; notes say what was left out and why.
+
+    Raises:
+        ValueError: a quantity that cannot be an interval: negative, not finite, or longer than the range of
+            ``COVARIATE_BOUNDS``.
+    """
+    key = _INTERVAL_KEY[task]
     for m in scan.take(_RANGE):
         notes.append(f"range {_fragment(m)!r} is not a single interval; give one value")
     cued: list[tuple[float, str]] = []
@@ -303,15 +341,16 @@ def _read_intervals(scan: _Scan, task: str, notes: list[str]) -> float | None:
             before, after = scan.masked[: m.start()], scan.masked[m.end() :]
             scan.consume(m)
             phrase = _fragment(m)
-            if before.endswith("-") and (len(before) == 1 or before[-2].isspace()):
-                notes.append(f"negative interval '-{phrase}' ignored; intervals are >= 0")
-                continue
-            if _BACKWARD.match(after):
-                notes.append(f"backward interval {phrase!r} ignored; the model predicts forward in time")
-                continue
             num = m.groupdict().get("num")
             amount = _number(num) + value if num is not None else value
             interval = _convert(amount, _unit(m) or "year", task)
+            if before.endswith("-") and (len(before) == 1 or before[-2].isspace()):
+                phrase, interval = f"-{phrase}", -interval
+            # every quantity, cued or not: "-2 years" or "1e999 years" is a slip to report, not a value to drop
+            interval = check_covariate(key, interval, _where(scan, phrase, "a follow-up interval"))
+            if _BACKWARD.match(after):
+                notes.append(f"backward interval {phrase!r} ignored; the model predicts forward in time")
+                continue
             is_cued = bool(m.group("plus")) or bool(_CUE_BEFORE.search(before)) or bool(_CUE_AFTER.match(after))
             (cued if is_cued else uncued).append((interval, phrase))
     if cued:
@@ -339,7 +378,7 @@ def _read_intervals(scan: _Scan, task: str, notes: list[str]) -> float | None:
 def _read_diagnosis(scan: _Scan, labels: tuple[str, ...], notes: list[str]) -> str | None:
     default = set(DEFAULT_DIAGNOSES)
     patterns = [
-        (re.escape(lab), lab)
+        (re.escape(" ".join(lab.split())), lab)  # the text's whitespace is collapsed, so is the label's
         for lab in labels
         if lab not in default and DEFAULT_DIAGNOSIS_ALIASES.get(lab.strip().lower()) not in default
     ]
@@ -412,12 +451,24 @@ def parse_instruction(
 
     Raises:
         TypeError: ``text`` is not a string.
-        ValueError: unknown ``task``.
+        ValueError: unknown ``task``; an instruction longer than :data:`MAX_INSTRUCTION_CHARS` characters
+            (whitespace runs counted as one); an impossible value: an age outside ``[0, 130]`` years, a
+            negative, infinite or longer-than-a-lifespan interval (the message names the phrase, the
+            covariate, its range and the value).
     """
     if task not in INSTRUCTION_COVARIATES:
         raise ValueError(f"`task` must be one of {tuple(INSTRUCTION_COVARIATES)}, got {task!r}.")
     if not isinstance(text, str):
         raise TypeError(f"instruction must be a string, got {type(text).__name__}.")
+    # once, in linear time, before any pattern runs: the patterns' separators ("[\s-]*") then never meet a
+    # long whitespace run, and the length bound below holds for any padding
+    text = _WHITESPACE.sub(" ", text).strip()
+    if len(text) > MAX_INSTRUCTION_CHARS:
+        raise ValueError(
+            f"instruction has {len(text)} characters (whitespace runs counted as one), more than "
+            f"MAX_INSTRUCTION_CHARS = {MAX_INSTRUCTION_CHARS}: give the covariates in a sentence or two, e.g. "
+            f"'75-year-old woman with AD, 4 years later' (starts {text[:60]!r})."
+        )
     labels = tuple(str(lab) for lab in diagnosis_labels)
     scan = _Scan(text)
     notes: list[str] = []
