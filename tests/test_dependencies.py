@@ -41,6 +41,8 @@ DISTRIBUTION_OF = {
 #: core dependencies that monai_igg needs without importing them itself, and what needs them
 USED_WITHOUT_IMPORT = {
     "fire": "python -m monai.bundle run (every command of the bundles) parses its arguments with Fire",
+    "einops": "MONAI's DiffusionModelUNet (the stage-2 network and the VDM baseline) imports einops' Rearrange "
+    "through an optional import of MONAI's, so MONAI does not declare it",
     "tensorboard": "MONAI's TensorBoardStatsHandler (the trainers' tensorboard_dir) writes through "
     "torch.utils.tensorboard, which needs it",
 }
@@ -201,10 +203,10 @@ def test_every_core_dependency_is_imported(package_imports, pyproject):
 
 
 def test_unused_core_dependency_is_found(package_imports, pyproject):
-    """The check above fails on a core dependency that nothing imports (einops, once)."""
+    """The check above fails on a core dependency that nothing imports (sentence-transformers, once)."""
     doctored = {"project": {**pyproject["project"], "dependencies": [*pyproject["project"]["dependencies"],
-                                                                     "einops>=0.6"]}}
-    assert unused_core(package_imports, doctored) == ["einops"]
+                                                                     "sentence-transformers>=2.2"]}}
+    assert unused_core(package_imports, doctored) == ["sentence-transformers"]
     no_numpy = [r for r in pyproject["project"]["dependencies"] if requirement_name(r) != "numpy"]
     doctored = {"project": {**pyproject["project"], "dependencies": no_numpy}}
     assert any(line.endswith(" numpy") for line in undeclared_at_load(package_imports, doctored))
