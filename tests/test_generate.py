@@ -47,6 +47,8 @@ def test_futures_are_written_on_the_scans_own_grid_with_its_header(walk):
     low = np.asarray(nib.load(str(out / "band_low.nii.gz")).dataobj)
     high = np.asarray(nib.load(str(out / "band_high.nii.gz")).dataobj)
     assert np.all(low <= high + 1e-4)
+    band = json.loads((out / "summary.json").read_text())["band"]
+    assert band["calibrated"] and band["floor"] > 0 and "validation pairs" in band["summary"]  # the shipped one
     mask = np.asarray(nib.load(str(out / "brain_mask.nii.gz")).dataobj) > 0
     dice = 2 * (mask & truth["brain_mask"]).sum() / (mask.sum() + truth["brain_mask"].sum())
     assert dice > 0.95, dice

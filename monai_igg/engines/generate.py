@@ -22,6 +22,7 @@ run leaves nothing half-written; an existing ``output_dir`` is replaced only wit
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -235,6 +236,17 @@ def _regional_changes(detjac: torch.Tensor, shape: tuple, scale: float, template
     return out
 
 
+def _intensity_scale(scan: np.ndarray, brain_mask: np.ndarray, model_image: np.ndarray) -> float:
+    """Scan intensities per model-grid intensity: the ratio of the 99th percentiles inside the brain (the
+    model image is the histogram-matched brain in [0, 1])."""
+    inside = np.asarray(scan)[brain_mask]
+    model = np.asarray(model_image)[np.asarray(model_image) > 0.05]
+    if inside.size == 0 or model.size == 0:
+        return 1.0
+    denominator = float(np.percentile(model, 99))
+    return float(np.percentile(inside, 99)) / denominator if denominator > 0 else 1.0
+
+
 def _band_calibration(model_dir: Path) -> BandCalibration | None:
     """The model's band calibration (``band_calibration.json`` beside the weights), or None with a log line."""
     from monai_igg.metrics.calibration import BandCalibration
@@ -376,7 +388,13 @@ def generate(
         return np.concatenate([raw.data[None].astype(np.float32), nmap.fill(raw.data, values)])
 
     native_future = dense(future)
-    low, high = sampler.band_bounds(mean, std, num_samples)
+    if calibration is not None:
+        # the floor is in the model grid's [0, 1] intensities; the scan's own voxels have the scanner's scale
+        scale = _intensity_scale(raw.data, prepared.brain_mask, prepared.model_image)
+        native_cal = dataclasses.replace(calibration, floor=calibration.floor * scale)
+        low, high = native_cal.bounds(mean, std, 2.0, num_samples)
+    else:
+        low, high = sampler.band_bounds(mean, std, num_samples)
     native_low, native_high = dense(low), dense(high)
     detjac = nmap.jacobian_determinant(nmap.carry(res.phi[medoid].cpu()))
     native_folded = int((detjac <= 0).sum())
