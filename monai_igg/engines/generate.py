@@ -44,7 +44,7 @@ if TYPE_CHECKING:
     from monai_igg.metrics.calibration import BandCalibration
 
 __all__ = ["generate", "GenerateError", "ScanInputError", "resolve_instruction", "default_model_dir", "is_native_scan",
-           "read_instruction", "REGIONS"]
+           "REGIONS"]
 
 logger = logging.getLogger("monai_igg.generate")
 
@@ -86,22 +86,6 @@ def is_native_scan(template: str | Path | None, image_shape) -> bool:
     while len(shape) > 3 and shape[-1] == 1:
         shape = shape[:-1]
     return shape != tuple(int(s) for s in image_shape)
-
-
-def read_instruction(instruction: str | None, instruction_file: str | Path | None = None) -> str | None:
-    """The instruction text: ``instruction_file``'s content when given (a path is never evaluated as code, where a
-    bundle override beginning with ``$`` is), else ``instruction``.
-
-    Raises:
-        GenerateError: an instruction file that does not exist or is not UTF-8 text.
-    """
-    if instruction_file is None:
-        return instruction
-    path = Path(instruction_file)
-    try:
-        return path.read_text(encoding="utf-8").strip()
-    except (OSError, UnicodeDecodeError) as e:
-        raise GenerateError(f"--instruction_file '{path}' cannot be read as UTF-8 text ({e}).") from e
 
 
 def resolve_instruction(instruction: str, covariates: Mapping[str, Any] | None = None) -> dict[str, Any]:
