@@ -5,7 +5,9 @@ trained model.
    uses its subject-level training / validation / test splits.
 2. Trains (or reloads from ``--out``) a small NeurEPDiff autoencoder (stage 1) and a small latent
    geodesic diffusion model (stage 2, MiniLM text + covariate tokens, DDPM T = 500, cosine schedule),
-   CPU-feasible sizes by default.
+   CPU-feasible sizes by default. With ``--bundle``, it loads a 2D brain bundle's shipped weights instead
+   and simulates that bundle's own cohort (its ``configs/quick.json`` ``simulation`` section) at ``--seed``:
+   the model a user gets, on a cohort it never saw when the seed is not 0.
 3. On the held-out test pairs, draws the same number of samples per pair with every few-step sampler of
    ``--samplers`` at every step count of ``--steps`` (DDIM also at ``--ddim-steps``) and with the DDPM
    scheduler over all 500 steps, in the same process on the same device (interleaved timing repeats, best
@@ -34,9 +36,11 @@ Samplers: ``ddim`` (:class:`~monai_igg.networks.schedulers.StridedDDIMScheduler`
 The training pipeline (:func:`prepare`) is shared with ``benchmarks/igg_figures.py``; the report's
 ``time_ratio`` / ``ssim_difference`` keys are DDIM at ``--ddim-steps``, as that script reads them.
 
-Example::
+Examples::
 
     python benchmarks/sampling.py --out /tmp/igg_bench --size 32 --threads 2 --steps 5 8 10 20 --samples 8
+    # the 2D brain bundle's shipped weights on a cohort simulated at a seed it was not trained on
+    python benchmarks/sampling.py --bundle bundles/igg_brain_mri --seed 1 --out /tmp/igg_bench_bundle --steps 8 10
 """
 
 from __future__ import annotations
@@ -92,6 +96,10 @@ def add_pipeline_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: leave)")
     p.add_argument("--retrain", action="store_true", help="ignore cached checkpoints")
+    p.add_argument("--bundle", default=None,
+                   help="benchmark a bundle's shipped weights (BUNDLE/models) on the cohort of its configs/quick.json "
+                        "`simulation` section, simulated at --seed (its training seed is 0: another seed gives a "
+                        "held-out cohort) instead of training the small models")
 
 
 def load_split(datalist: Path, key: str) -> list[dict]:
@@ -167,6 +175,26 @@ def stage2(args, ae, text_encoder, train: list[dict], val: list[dict], device) -
     return trainer.ema.module.eval()
 
 
+def bundle_simulation(bundle: str | Path, seed: int) -> dict:
+    """The simulator's keyword arguments of a 2D brain bundle's quick configuration, at ``seed``.
+
+    Raises:
+        ValueError: the bundle's task is not the brain, or its ``spatial_dims`` is not 2.
+    """
+    from monai.bundle import ConfigParser
+
+    configs = Path(bundle) / "configs"
+    parser = ConfigParser()
+    parser.read_config([str(configs / "train.json"), str(configs / "quick.json")])
+    if parser["task"] != "brain" or int(parser["spatial_dims"]) != 2:
+        raise ValueError(f"--bundle {bundle}: this benchmark takes a 2D brain bundle, got task={parser['task']!r}, "
+                         f"spatial_dims={parser['spatial_dims']}.")
+    sim = dict(parser.get_parsed_content("simulation"))
+    sim.update(seed=int(seed), save_velocities=False)
+    sim.pop("spatial_dims", None)
+    return {"spatial_dims": 2, **sim}
+
+
 def prepare(args) -> dict:
     """Cohort, text encoder, trained stage-1 and stage-2 models (cached under ``args.out``)."""
     if args.threads > 0:
@@ -176,14 +204,27 @@ def prepare(args) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    datalist = simulate_brain_cohort(out / f"cohort_{args.size}", spatial_dims=2, size=args.size,
-                                     num_subjects=args.subjects, seed=args.seed, save_velocities=False)
+    if args.bundle is not None:
+        sim = bundle_simulation(args.bundle, args.seed)
+        args.size = int(sim["size"])
+        print(f"simulating the {args.bundle} cohort at seed {args.seed} ({sim['num_subjects']} subjects) ...",
+              flush=True)
+        datalist = simulate_brain_cohort(out / f"cohort_{Path(args.bundle).name}_seed{args.seed}", **sim)
+    else:
+        datalist = simulate_brain_cohort(out / f"cohort_{args.size}", spatial_dims=2, size=args.size,
+                                         num_subjects=args.subjects, seed=args.seed, save_velocities=False)
     train, val, test = (load_split(datalist, k) for k in ("training", "validation", "test"))
     print(f"cohort: {len(train)} train / {len(val)} val / {len(test)} test pairs at {args.size}^2 "
           f"({time.perf_counter() - t0:.0f} s)", flush=True)
     text_encoder = MiniLMTextEncoder(device=device)
-    ae = stage1(args, train, val, device)
-    net = stage2(args, ae, text_encoder, train, val, device)
+    if args.bundle is not None:
+        models = Path(args.bundle) / "models"
+        ae = load_autoencoder(models / "model_autoencoder.pt", map_location=device).eval()
+        net = load_diffusion(models / "model.pt", map_location=device).eval()
+        print(f"loaded the shipped weights of {models}", flush=True)
+    else:
+        ae = stage1(args, train, val, device)
+        net = stage2(args, ae, text_encoder, train, val, device)
     return {"device": device, "train": train, "val": val, "test": test, "ae": ae, "net": net,
             "text_encoder": text_encoder}
 
@@ -350,16 +391,18 @@ def main(argv=None) -> dict:
     rows: dict = {}
     # interleaved repeats, best time of each: the CPU here is shared, single timings are noisy;
     # the same seed gives the same samples in every repeat
-    for _ in range(args.repeats):
+    for rep in range(args.repeats):
         for label, name, steps, seed in configs:
             sampler = samplers[label]
             seconds, res = run_sampler(sampler, test, args.samples, steps, seed, args.image_scale,
                                        args.text_scale, device)
+            print(f"timing repeat {rep + 1}/{args.repeats}: {label} {seconds:.1f} s", flush=True)
             if label not in rows or seconds < rows[label]["seconds"]:
                 rows[label] = {"sampler": name, "steps": steps, "nfe": len(sampler.scheduler.timesteps),
                                "seconds": seconds, **score(res, test, args.samples, ssim)}
     if args.dose_samples > 0:
-        for label, _, steps, seed in configs:
+        for i, (label, _, steps, seed) in enumerate(configs):
+            print(f"dose response {i + 1}/{len(configs)}: {label} ...", flush=True)
             rows[label].update(dose_response(samplers[label], test, steps, args.dose_samples, args.intervals,
                                              seed, args.image_scale, args.text_scale, device))
     ref = rows["ddpm-500"]

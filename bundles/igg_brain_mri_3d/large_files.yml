@@ -5,9 +5,9 @@
 large_files:
   - path: "models/model_autoencoder.pt"
     url: ""
-    hash_val: "a46313ea66c8ceff3d2938fb5ccabfeb"
+    hash_val: "7cdd632606af0b0f6d710187b7a8ad33"
     hash_type: "md5"
   - path: "models/model.pt"
     url: ""
-    hash_val: "f22879b5f4a02951a966c3fb39277760"
+    hash_val: "2676fe62603d89115d70118f3bd5e879"
     hash_type: "md5"
