@@ -64,6 +64,7 @@ from monai_igg.engines.sampler import IGGSampler
 from monai_igg.engines.stage1 import load_autoencoder, train_autoencoder
 from monai_igg.engines.stage2 import build_stage2_trainer, compute_latents, load_diffusion
 from monai_igg.evaluation import spearman  # scipy.stats.spearmanr; NaN for a constant input
+from monai_igg.evaluation.table1 import _bundle_parser, _load_igg
 from monai_igg.geodesic import FluidMetric
 from monai_igg.networks.autoencoder import NeurEPDiffAutoencoder
 from monai_igg.networks.covariates import DEFAULT_COVARIATES
@@ -175,24 +176,16 @@ def stage2(args, ae, text_encoder, train: list[dict], val: list[dict], device) -
     return trainer.ema.module.eval()
 
 
-def bundle_simulation(bundle: str | Path, seed: int) -> dict:
-    """The simulator's keyword arguments of a 2D brain bundle's quick configuration, at ``seed``.
+def bundle_simulation(parser, seed: int) -> dict:
+    """The simulator's keyword arguments of a 2D brain bundle's parsed quick configuration, at ``seed``.
 
     Raises:
         ValueError: the bundle's task is not the brain, or its ``spatial_dims`` is not 2.
     """
-    from monai.bundle import ConfigParser
-
-    configs = Path(bundle) / "configs"
-    parser = ConfigParser()
-    parser.read_config([str(configs / "train.json"), str(configs / "quick.json")])
     if parser["task"] != "brain" or int(parser["spatial_dims"]) != 2:
-        raise ValueError(f"--bundle {bundle}: this benchmark takes a 2D brain bundle, got task={parser['task']!r}, "
-                         f"spatial_dims={parser['spatial_dims']}.")
-    sim = dict(parser.get_parsed_content("simulation"))
-    sim.update(seed=int(seed), save_velocities=False)
-    sim.pop("spatial_dims", None)
-    return {"spatial_dims": 2, **sim}
+        raise ValueError(f"--bundle {parser['bundle_root']}: this benchmark takes a 2D brain bundle, got "
+                         f"task={parser['task']!r}, spatial_dims={parser['spatial_dims']}.")
+    return {**parser.get_parsed_content("simulation"), "seed": int(seed), "save_velocities": False}
 
 
 def prepare(args) -> dict:
@@ -204,8 +197,9 @@ def prepare(args) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    if args.bundle is not None:
-        sim = bundle_simulation(args.bundle, args.seed)
+    parser = _bundle_parser(Path(args.bundle), out) if args.bundle is not None else None
+    if parser is not None:
+        sim = bundle_simulation(parser, args.seed)
         args.size = int(sim["size"])
         print(f"simulating the {args.bundle} cohort at seed {args.seed} ({sim['num_subjects']} subjects) ...",
               flush=True)
@@ -216,13 +210,12 @@ def prepare(args) -> dict:
     train, val, test = (load_split(datalist, k) for k in ("training", "validation", "test"))
     print(f"cohort: {len(train)} train / {len(val)} val / {len(test)} test pairs at {args.size}^2 "
           f"({time.perf_counter() - t0:.0f} s)", flush=True)
-    text_encoder = MiniLMTextEncoder(device=device)
-    if args.bundle is not None:
-        models = Path(args.bundle) / "models"
-        ae = load_autoencoder(models / "model_autoencoder.pt", map_location=device).eval()
-        net = load_diffusion(models / "model.pt", map_location=device).eval()
-        print(f"loaded the shipped weights of {models}", flush=True)
+    if parser is not None:
+        # the bundle's own networks, weight loaders (with their config check) and text encoder
+        ae, net, text_encoder = _load_igg(parser, device)
+        print(f"loaded the shipped weights of {Path(args.bundle) / 'models'}", flush=True)
     else:
+        text_encoder = MiniLMTextEncoder(device=device)
         ae = stage1(args, train, val, device)
         net = stage2(args, ae, text_encoder, train, val, device)
     return {"device": device, "train": train, "val": val, "test": test, "ae": ae, "net": net,
