@@ -481,3 +481,22 @@ def test_release_tool_updates_metadata_readme_and_hashes(tmp_path):
     del report["geodesic"]["v0_relative_l2_vs_ground_truth"]
     with pytest.raises(KeyError, match="v0_relative_l2"):
         tool.eval_metrics_from_report(report)
+
+
+def test_checkpoint_config_key_added_later_reads_as_its_default(tmp_path):
+    """A weights file written before a network argument existed was trained with its default: the config check
+    accepts a config that builds the default and names the key when the config asks for another value."""
+    from monai_igg.engines.checks import check_checkpoint_config
+    from monai_igg.networks.covariates import DEFAULT_COVARIATES
+    from monai_igg.networks.diffusion import LatentGeodesicDiffusion
+
+    kw = dict(text_embed_dim=4, cross_attention_dim=8, covariates=DEFAULT_COVARIATES, channels=(8, 8),
+              attention_levels=(False, True), num_head_channels=8, norm_num_groups=8, num_train_timesteps=20)
+    net = LatentGeodesicDiffusion(2, 2, 4, (4, 4), (16, 16), **kw)
+    old = {k: v for k, v in net.config.items() if k not in ("latent_time_covariate", "latent_time_floor")}
+    path = tmp_path / "model.pt"
+    torch.save({"config": old, "network": net.state_dict()}, path)
+    assert check_checkpoint_config(path, net) == str(path)
+    timed = LatentGeodesicDiffusion(2, 2, 4, (4, 4), (16, 16), latent_time_covariate="interval_years", **kw)
+    with pytest.raises(ValueError, match="latent_time_covariate: file None, config 'interval_years'"):
+        check_checkpoint_config(path, timed)

@@ -196,3 +196,46 @@ def test_covariates_drop_on_their_own():
     assert torch.equal(ref[~dropped, -k:], ctx[~dropped, -k:])
     with pytest.raises(ValueError, match="covariate_drop_prob"):
         tiny(covariate_drop_prob=1.5)
+
+
+def test_latent_time_covariate_models_the_change_per_unit_time():
+    net = tiny(latent_time_covariate="interval_years", latent_time_floor=0.5)
+    assert net.config["latent_time_covariate"] == "interval_years"
+    rate = torch.randn(6, 5, 3, 4, 4) * 2.0 + 1.0
+    tau = torch.tensor([0.5, 1.0, 2.0, 3.0, 4.0, 5.0])
+    cov = torch.full((6, len(DEFAULT_COVARIATES)), float("nan"))
+    cov[:, 0] = tau
+    z = rate * tau.view(-1, 1, 1, 1, 1)  # latents that grow in proportion to the interval
+    net.fit_normalization(z, torch.rand(6, 1, 16, 16), covariates=cov)
+    # the statistics are those of the rate: the same network fit on the rates at interval 1 agrees
+    ref = tiny()
+    ref.fit_normalization(rate, torch.rand(6, 1, 16, 16))
+    assert torch.allclose(net.latent_shift, ref.latent_shift, atol=1e-5)
+    assert torch.allclose(net.latent_scale, ref.latent_scale, atol=1e-5)
+    zn = net.normalize(z, cov)
+    assert torch.allclose(zn, ref.normalize(rate), atol=1e-5)
+    assert torch.allclose(net.denormalize(zn, cov), z, atol=1e-4)
+    # an interval below the floor divides by the floor (interval 0 is not a division by zero)
+    cov0 = cov.clone()
+    cov0[:, 0] = 0.0
+    assert torch.allclose(net.denormalize(zn, cov0), ref.denormalize(zn) * 0.5, atol=1e-5)
+    assert net.time_factor(cov0).tolist() == [0.5] * 6
+    assert tiny().time_factor(cov) is None
+
+
+def test_latent_time_covariate_bad_input():
+    with pytest.raises(ValueError, match="'weeks' is not one of the model's covariates"):
+        tiny(latent_time_covariate="weeks")
+    with pytest.raises(ValueError, match="'diagnosis' must be a continuous covariate"):
+        tiny(latent_time_covariate="diagnosis")
+    with pytest.raises(ValueError, match="latent_time_floor must be a positive"):
+        tiny(latent_time_covariate="interval_years", latent_time_floor=0.0)
+    net = tiny(latent_time_covariate="interval_years")
+    z = torch.randn(2, 5, 3, 4, 4)
+    with pytest.raises(ValueError, match="needs the covariates as a \\(B, 4\\) tensor, got NoneType"):
+        net.normalize(z)
+    cov = torch.tensor([[2.0, 70.0, 0.0, 0.0], [float("nan"), 70.0, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="rows \\[1\\] do not give: say the interval"):
+        net.denormalize(z, cov)
+    with pytest.raises(ValueError, match="'interval_years'"):
+        net.fit_normalization(z, torch.rand(2, 1, 16, 16))

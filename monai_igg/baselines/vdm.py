@@ -351,7 +351,8 @@ class VDMSampler(IGGSampler):
             ValueError: a template size the model was not trained for, one text per template not given, negative
                 guidance scales, ``num_samples < 1`` or ``batch_size < 1``.
         """
-        templates, cond, context = self._prepare(template, texts, covariates, image_scale, text_scale, num_samples)
+        templates, cond, context, _ = self._prepare(template, texts, covariates, image_scale, text_scale,
+                                                    num_samples)
         m = templates.shape[0]
         total = m * num_samples
         bs = min(total, 32) if batch_size is None else int(batch_size)

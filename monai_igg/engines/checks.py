@@ -593,6 +593,11 @@ def check_checkpoint_config(path: PathLike, network: Any, name: str = "network_d
     if not isinstance(saved, Mapping):
         raise ValueError(f"'{path}' has no 'config' entry: it was not written by the bundle's training.")
     built = dict(network.config)
+    # a key the file lacks was added to the network after the file was written: the file was trained with that
+    # argument's default, so the config agrees when it builds the default
+    defaults = {k: p.default for k, p in inspect.signature(type(network).__init__).parameters.items()
+                if p.default is not inspect.Parameter.empty}
+    saved = {**{k: defaults[k] for k in built if k not in saved and k in defaults}, **saved}
     keys = sorted(set(saved) | set(built))
     diff = [f"{k}: file {saved.get(k)!r}, config {built.get(k)!r}" for k in keys if saved.get(k) != built.get(k)]
     if diff:

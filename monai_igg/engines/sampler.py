@@ -309,7 +309,7 @@ class IGGSampler:
     @torch.no_grad()
     def _denoise(self, cond: torch.Tensor, context: torch.Tensor, image_scale: float, text_scale: float,
                  num_inference_steps: int | None, generator: torch.Generator | None, desc: str,
-                 progress: bool) -> torch.Tensor:
+                 progress: bool, covariates: torch.Tensor | None = None) -> torch.Tensor:
         m = self.diffusion
         n = cond.shape[0]
         z = torch.randn((n, *m.latent_geodesic_shape), generator=generator, device=self.device)
@@ -322,7 +322,7 @@ class IGGSampler:
                 z, _ = self.scheduler.step(eps, int(t), z, eta=self.eta, generator=generator)
             else:
                 z, _ = self.scheduler.step(eps, int(t), z, generator=generator)
-        return m.denormalize(z)
+        return m.denormalize(z, covariates)
 
     @torch.no_grad()
     def _realise(self, templates: torch.Tensor, latents: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -341,7 +341,10 @@ class IGGSampler:
                 "folding_fraction": folding, "latents": latents}
 
     def _prepare(self, template: torch.Tensor, texts: Any, covariates: Any, image_scale: float,
-                 text_scale: float, num_samples: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                 text_scale: float, num_samples: int,
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Templates, their conditions, the text context and the covariates ``(M, K)`` (None without
+        covariate tokens) of a call, checked before any sampling."""
         check_guidance_scales(image_scale, text_scale)
         if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
             raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}.")
@@ -356,7 +359,9 @@ class IGGSampler:
         self.autoencoder.eval()
         cond = self.diffusion.template_condition(templates)
         context = self.diffusion.text_context(emb, cov, m)
-        return templates, cond, context
+        if getattr(self.diffusion, "latent_time_covariate", None) is not None:
+            self.diffusion.time_factor(cov)  # a request without the interval fails here, before any sampling
+        return templates, cond, context, cov
 
     @torch.no_grad()
     def sample(
@@ -394,8 +399,8 @@ class IGGSampler:
                 :data:`~monai_igg.networks.covariates.COVARIATE_BOUNDS`), a number of texts that differs from the
                 number of templates, negative guidance scales, ``num_samples < 1``.
         """
-        templates, cond, context = self._prepare(template, texts, covariates, image_scale, text_scale,
-                                                 num_samples)
+        templates, cond, context, cov = self._prepare(template, texts, covariates, image_scale, text_scale,
+                                                      num_samples)
         m = templates.shape[0]
         total = m * num_samples
         bs = min(total, 32) if batch_size is None else int(batch_size)
@@ -407,7 +412,7 @@ class IGGSampler:
         for k, start in enumerate(range(0, total, bs)):
             idx = pair[start : start + bs]
             z = self._denoise(cond[idx], context[idx], image_scale, text_scale, num_inference_steps, generator,
-                              f"IGG sampling {k + 1}/{chunks}", self.progress)
+                              f"IGG sampling {k + 1}/{chunks}", self.progress, None if cov is None else cov[idx])
             parts.append(self._realise(templates[idx], z))
         out = {key: torch.cat([p[key] for p in parts]) for key in parts[0]}
         return IGGSample(template_index=pair, **out)
@@ -443,8 +448,8 @@ class IGGSampler:
         Raises:
             ValueError: more than one template, or the errors of :meth:`sample`.
         """
-        templates, cond, context = self._prepare(template, texts, covariates, image_scale, text_scale,
-                                                 num_samples)
+        templates, cond, context, cov = self._prepare(template, texts, covariates, image_scale, text_scale,
+                                                      num_samples)
         if templates.shape[0] != 1:
             raise ValueError(f"confidence takes one template, got shape {tuple(template.shape)}.")
         if batch_size < 1:
@@ -455,7 +460,8 @@ class IGGSampler:
         for start in tqdm(starts, desc="IGG confidence", disable=not self.progress):
             n = min(batch_size, num_samples - start)
             z = self._denoise(cond.expand(n, *cond.shape[1:]), context.expand(n, *context.shape[1:]),
-                              image_scale, text_scale, num_inference_steps, generator, "", False)
+                              image_scale, text_scale, num_inference_steps, generator, "", False,
+                              None if cov is None else cov.expand(n, -1))
             res = self._realise(templates.expand(n, *templates.shape[1:]), z)
             images.update(res["images"])
             detjac.update(res["detjac"])

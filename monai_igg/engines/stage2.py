@@ -165,8 +165,9 @@ class LatentDiffusionPrepareBatch(DiffusionPrepareBatch):
         if not isinstance(batchdata, Mapping) or LATENT not in batchdata or TEMPLATE not in batchdata:
             raise ValueError(f"a stage-2 batch is a dict with keys {LATENT!r} and {TEMPLATE!r}, got "
                              f"{sorted(batchdata) if isinstance(batchdata, Mapping) else type(batchdata).__name__}.")
-        z = self.network.normalize(_plain(batchdata[LATENT]).to(device, torch.float32))
+        z = _plain(batchdata[LATENT]).to(device, torch.float32)
         template, text, cov = _batch_conditions(batchdata, torch.device(device) if device is not None else z.device)
+        z = self.network.normalize(z, cov)
         noise = self.get_noise(z)
         timesteps = self.get_timesteps(z)
         self.scheduler.to(z.device)

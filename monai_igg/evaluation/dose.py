@@ -176,7 +176,10 @@ def evaluate_dose_response(
         step = math.lcm(bs, int(dose_samples)) // int(dose_samples)
         chunk = step * max(1, 64 // (step * int(dose_samples)))
         parts = []
+        logger.info("dose-response: %d cells (%d templates) x %d samples, in %d chunks", len(cells),
+                    len(tmpl_items), dose_samples, math.ceil(len(cells) / chunk))
         for i in range(0, len(cells), chunk):
+            logger.info("dose-response: cells %d-%d of %d", i + 1, min(i + chunk, len(cells)), len(cells))
             res_d = sampler.sample(
                 torch.stack(c_src[i : i + chunk]), c_txt[i : i + chunk],
                 None if c_cov is None else c_cov[i : i + chunk], num_samples=dose_samples, generator=gen,

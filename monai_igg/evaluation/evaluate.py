@@ -80,6 +80,7 @@ def evaluate_igg(
     plot: bool = True,
     calibration_split: str | None = "validation",
     calibration_file: PathLike | None = None,
+    progress: bool = True,
 ) -> dict[str, Any]:
     """Evaluate a trained IGG model on the held-out pairs; write ``report.json`` and ``report.md``.
 
@@ -109,6 +110,8 @@ def evaluate_igg(
             and a datalist without that split gets none, with a log line).
         calibration_file: also write the calibration there (e.g. beside the weights, where inference finds it);
             it is always written to ``output_dir/band_calibration.json``.
+        progress: a progress bar over the denoising steps of every sampled batch (the phases are logged either
+            way): a 3D evaluation samples for tens of minutes on a CPU.
 
     Returns:
         the report dict (also in ``report.json``).
@@ -133,11 +136,12 @@ def evaluate_igg(
         "image_shape": list(src.shape[2:]),
         "device": str(device),
     }
+    logger.info("evaluate: stage-1 geodesic error on %d %s pairs", len(items), data_list_key)
     report["geodesic"] = evaluate_geodesic(
         ae, src, tgt, items, ssim=ssim, batch_size=batch_size, shooting_method=shooting_method,
         plot_path=out_dir / "geodesic_error.png" if plot else None,
     )
-    sampler = IGGSampler(ae, diffusion, text_encoder, scheduler=scheduler, device=device, progress=False)
+    sampler = IGGSampler(ae, diffusion, text_encoder, scheduler=scheduler, device=device, progress=bool(progress))
     kw = dict(image_scale=image_scale, text_scale=text_scale, num_inference_steps=num_inference_steps,
               batch_size=batch_size)
     calibration = None
@@ -148,6 +152,8 @@ def evaluate_igg(
             calibration.save(out_dir / "band_calibration.json")
             if calibration_file is not None:
                 calibration.save(calibration_file)
+    logger.info("evaluate: sampling %d %s pairs x %d samples (%s inference steps)", len(items), data_list_key,
+                num_samples, num_inference_steps)
     report["generation"] = evaluate_generation(
         sampler, src, tgt, items, ssim, task=task, use_text=text_encoder is not None, num_samples=num_samples,
         region=dose_region, generator=torch.Generator(device=device).manual_seed(seed), calibration=calibration,
@@ -161,6 +167,8 @@ def evaluate_igg(
         plot_band_reliability(curves, out_dir / "band_reliability.png",
                               title=f"band of the sampled futures, K = {num_samples}")
     ranges = diffusion.training_ranges() if hasattr(diffusion, "training_ranges") else {}
+    logger.info("evaluate: dose-response over %s = %s, %d samples per cell", dose_covariate, list(dose_values),
+                dose_samples)
     report["dose_response"] = evaluate_dose_response(
         sampler, items, task=task, text_encoder=text_encoder, datalist=datalist, dose_covariate=dose_covariate,
         dose_values=dose_values, dose_groups=dose_groups, dose_region=dose_region, dose_samples=dose_samples,

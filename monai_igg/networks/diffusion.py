@@ -105,6 +105,18 @@ class LatentGeodesicDiffusion(nn.Module):
         context_to_timestep: also add an MLP of the whole flattened context (text and covariate tokens, or
             their null tokens) to the UNet's timestep embedding, so that the instruction modulates every
             ResNet block (as Imagen adds its pooled text embedding), not only the cross-attention levels.
+        latent_time_covariate: the name of a continuous covariate that measures the time a geodesic spans (e.g.
+            ``"interval_years"``), or None. With it the network models the latent geodesic per unit of that
+            time: :meth:`normalize` divides each latent by its pair's value (floored at ``latent_time_floor``)
+            and :meth:`denormalize` multiplies it back, so the sampler returns ``tau * z`` for a request of
+            interval ``tau``. Given the covariate this is an exact change of variables. Why: a geodesic
+            reached in time ``tau`` is the geodesic of ``tau * v0`` reached in time 1, so the latent grows
+            about in proportion to the interval; without the division the network has to learn that growth
+            from one covariate token, and a network trained on a few dozen subjects under-does it (the
+            change comes out shrunk towards that of the average interval). The network then learns the
+            rate, which varies far less between pairs.
+        latent_time_floor: the smallest divisor (a pair of interval 0 is the identity; its latent stays as is
+            up to this factor).
         prediction_type: what the network predicts, as MONAI's schedulers name it: ``"v_prediction"``
             (default, ``v = sqrt(a) eps - sqrt(1 - a) z_0``), ``"epsilon"`` (the paper's choice) or
             ``"sample"`` (``z_0``). Why v by default: with the cosine schedule at T = 500 ``alpha_bar`` at
@@ -145,6 +157,8 @@ class LatentGeodesicDiffusion(nn.Module):
         prediction_type: str = "v_prediction",
         context_to_timestep: bool = False,
         covariate_drop_prob: float = 0.0,
+        latent_time_covariate: str | None = None,
+        latent_time_floor: float = 0.25,
     ) -> None:
         super().__init__()
         if spatial_dims not in (2, 3):
@@ -173,6 +187,20 @@ class LatentGeodesicDiffusion(nn.Module):
             raise ValueError(
                 f"prediction_type must be 'epsilon', 'v_prediction' or 'sample', got {prediction_type!r}."
             )
+        time_index = None
+        if latent_time_covariate is not None:
+            specs = [CovariateSpec.from_any(c) for c in (covariates or [])]
+            names, kinds = [c.name for c in specs], [c.kind for c in specs]
+            if latent_time_covariate not in names:
+                raise ValueError(f"latent_time_covariate {latent_time_covariate!r} is not one of the model's "
+                                 f"covariates {names}.")
+            time_index = names.index(latent_time_covariate)
+            if kinds[time_index] != "continuous":
+                raise ValueError(f"latent_time_covariate {latent_time_covariate!r} must be a continuous covariate, "
+                                 f"got kind {kinds[time_index]!r}.")
+        if not (isinstance(latent_time_floor, (int, float)) and latent_time_floor > 0
+                and latent_time_floor < float("inf")):
+            raise ValueError(f"latent_time_floor must be a positive finite number, got {latent_time_floor!r}.")
         if fold_frames is None:
             fold_frames = spatial_dims == 3
         if spatial_dims == 3 and not fold_frames:
@@ -195,7 +223,11 @@ class LatentGeodesicDiffusion(nn.Module):
             "num_train_timesteps": int(num_train_timesteps), "schedule": str(schedule),
             "prediction_type": str(prediction_type), "context_to_timestep": bool(context_to_timestep),
             "covariate_drop_prob": float(covariate_drop_prob),
+            "latent_time_covariate": latent_time_covariate, "latent_time_floor": float(latent_time_floor),
         }
+        self.latent_time_covariate = latent_time_covariate
+        self.latent_time_floor = float(latent_time_floor)
+        self._time_index = time_index
         self.spatial_dims = spatial_dims
         self.latent_channels = int(latent_channels)
         self.num_frames = int(num_frames)
@@ -309,7 +341,9 @@ class LatentGeodesicDiffusion(nn.Module):
         """Fit the per-channel latent shift/scale (and the template-gradient scale).
 
         Args:
-            latents: training latent geodesics ``(N, T+1, C, *s)`` (un-normalised).
+            latents: training latent geodesics ``(N, T+1, C, *s)`` (un-normalised; with ``latent_time_covariate``
+                divided by their :meth:`time_factor` first, so the statistics are those of the change per unit
+                time).
             templates: optional training templates ``(N, image_channels, *S)``; their gradient's std
                 becomes the template-condition scale.
             eps: floor of the scales.
@@ -320,10 +354,11 @@ class LatentGeodesicDiffusion(nn.Module):
             ValueError: shapes that do not match the model.
         """
         self._check_latents(latents, "latents")
+        latents = self.per_unit_time(latents, covariates)
         dims = [0, 1] + list(range(3, latents.ndim))
         self.latent_shift.copy_(latents.mean(dim=dims).to(self.latent_shift))
         self.latent_scale.copy_(latents.std(dim=dims).clamp_min(eps).to(self.latent_scale))
-        self.latent_bound.copy_(self.normalize(latents.to(self.latent_shift)).abs().max())
+        self.latent_bound.copy_(self._standardise(latents.to(self.latent_shift)).abs().max())
         if templates is not None:
             self._check_template(templates)
             g = template_gradient(templates.to(self.null_template), self.latent_shape)
@@ -358,13 +393,48 @@ class LatentGeodesicDiffusion(nn.Module):
     def _stat_shape(self, x: torch.Tensor) -> tuple[int, ...]:
         return (1, 1, self.latent_channels) + (1,) * (x.ndim - 3)
 
-    def normalize(self, z: torch.Tensor) -> torch.Tensor:
-        """``(z - shift) / scale`` per channel; ``z`` is ``(B, T+1, C, *s)``."""
+    def time_factor(self, covariates: torch.Tensor | None) -> torch.Tensor | None:
+        """The divisor of each latent, ``max(covariates[:, latent_time_covariate], latent_time_floor)`` ``(B,)``;
+        None for a model without ``latent_time_covariate``.
+
+        Raises:
+            ValueError: the model divides by a covariate and ``covariates`` is None, not ``(B, K)``, or misses
+                that covariate (NaN) in some row.
+        """
+        if self.latent_time_covariate is None:
+            return None
+        k = len(self.covariate_embedding.specs) if self.covariate_embedding is not None else 0
+        if not isinstance(covariates, torch.Tensor) or covariates.ndim != 2 or covariates.shape[1] != k:
+            got = tuple(covariates.shape) if isinstance(covariates, torch.Tensor) else type(covariates).__name__
+            raise ValueError(f"this model divides its latents by the covariate {self.latent_time_covariate!r}: it "
+                             f"needs the covariates as a (B, {k}) tensor, got {got}.")
+        tau = covariates[:, self._time_index].to(torch.float32)
+        if bool(torch.isnan(tau).any()):
+            rows = torch.nonzero(torch.isnan(tau)).flatten().tolist()
+            raise ValueError(f"this model generates the change per unit of {self.latent_time_covariate!r}, which "
+                             f"rows {rows[:10]} do not give: say the interval (e.g. '4 years later').")
+        return tau.clamp_min(self.latent_time_floor)
+
+    def per_unit_time(self, z: torch.Tensor, covariates: torch.Tensor | None) -> torch.Tensor:
+        """``z / time_factor(covariates)`` (``z`` unchanged without ``latent_time_covariate``)."""
+        tau = self.time_factor(covariates)
+        if tau is None:
+            return z
+        return z / tau.to(z).view(-1, *([1] * (z.ndim - 1)))
+
+    def _standardise(self, z: torch.Tensor) -> torch.Tensor:
         return (z - self.latent_shift.view(self._stat_shape(z))) / self.latent_scale.view(self._stat_shape(z))
 
-    def denormalize(self, z: torch.Tensor) -> torch.Tensor:
+    def normalize(self, z: torch.Tensor, covariates: torch.Tensor | None = None) -> torch.Tensor:
+        """``(z / tau - shift) / scale`` per channel, ``tau`` = :meth:`time_factor` (1 without
+        ``latent_time_covariate``); ``z`` is ``(B, T+1, C, *s)``, ``covariates`` ``(B, K)``."""
+        return self._standardise(self.per_unit_time(z, covariates))
+
+    def denormalize(self, z: torch.Tensor, covariates: torch.Tensor | None = None) -> torch.Tensor:
         """Inverse of :meth:`normalize`."""
-        return z * self.latent_scale.view(self._stat_shape(z)) + self.latent_shift.view(self._stat_shape(z))
+        z = z * self.latent_scale.view(self._stat_shape(z)) + self.latent_shift.view(self._stat_shape(z))
+        tau = self.time_factor(covariates)
+        return z if tau is None else z * tau.to(z).view(-1, *([1] * (z.ndim - 1)))
 
     # ------------------------------------------------------------------ checks
     def _check_latents(self, x: torch.Tensor, name: str = "x") -> None:
