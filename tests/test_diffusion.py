@@ -201,13 +201,15 @@ def test_covariates_drop_on_their_own():
 def test_latent_time_covariate_models_the_change_per_unit_time():
     net = tiny(latent_time_covariate="interval_years", latent_time_floor=0.5)
     assert net.config["latent_time_covariate"] == "interval_years"
+    origin = torch.randn(5, 3, 4, 4) * 3.0  # the latent of no change, which the encoder does not map to zero
     rate = torch.randn(6, 5, 3, 4, 4) * 2.0 + 1.0
     tau = torch.tensor([0.5, 1.0, 2.0, 3.0, 4.0, 5.0])
     cov = torch.full((6, len(DEFAULT_COVARIATES)), float("nan"))
     cov[:, 0] = tau
-    z = rate * tau.view(-1, 1, 1, 1, 1)  # latents that grow in proportion to the interval
-    net.fit_normalization(z, torch.rand(6, 1, 16, 16), covariates=cov)
-    # the statistics are those of the rate: the same network fit on the rates at interval 1 agrees
+    z = origin + rate * tau.view(-1, 1, 1, 1, 1)  # latents whose change grows in proportion to the interval
+    net.fit_normalization(z, torch.rand(6, 1, 16, 16), covariates=cov, origin=origin)
+    assert torch.equal(net.latent_origin, origin)
+    # the statistics are those of the rate: the same network fit on the rates agrees
     ref = tiny()
     ref.fit_normalization(rate, torch.rand(6, 1, 16, 16))
     assert torch.allclose(net.latent_shift, ref.latent_shift, atol=1e-5)
@@ -218,9 +220,18 @@ def test_latent_time_covariate_models_the_change_per_unit_time():
     # an interval below the floor divides by the floor (interval 0 is not a division by zero)
     cov0 = cov.clone()
     cov0[:, 0] = 0.0
-    assert torch.allclose(net.denormalize(zn, cov0), ref.denormalize(zn) * 0.5, atol=1e-5)
+    assert torch.allclose(net.denormalize(zn, cov0), origin + ref.denormalize(zn) * 0.5, atol=1e-4)
     assert net.time_factor(cov0).tolist() == [0.5] * 6
-    assert tiny().time_factor(cov) is None
+    assert tiny().time_factor(cov) is None and "latent_origin" not in tiny().state_dict()
+    # without a given origin it is the intercept at interval 0 of the latents' line in the interval
+    common = origin + torch.randn(5, 3, 4, 4)[None] * tau.view(-1, 1, 1, 1, 1)
+    fitted = tiny(latent_time_covariate="interval_years")
+    fitted.fit_normalization(common, torch.rand(6, 1, 16, 16), covariates=cov)
+    assert torch.allclose(fitted.latent_origin, origin, atol=1e-4)
+    with pytest.raises(ValueError, match="at least two intervals"):
+        fitted.fit_normalization(common, None, covariates=torch.where(torch.isnan(cov), cov, 2.0))
+    with pytest.raises(ValueError, match="origin must be one latent geodesic"):
+        fitted.fit_normalization(common, None, covariates=cov, origin=origin[0])
 
 
 def test_latent_time_covariate_bad_input():

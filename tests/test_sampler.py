@@ -273,11 +273,12 @@ def test_paraphrases_are_encoded_in_the_training_wording(covariate_model):
 
 
 def test_latent_time_covariate_scales_the_sample_by_the_interval(parts):
-    """The same network, noise and request: a model that learned the change per year returns the per-year
-    latent times the requested interval; a request without an interval is refused before any sampling."""
+    """The same network, noise and request: a model that learned the change per year returns the latent of no
+    change plus the per-year change times the requested interval; a request without an interval is refused
+    before any sampling."""
     ae, net, te = parts
     timed = LatentGeodesicDiffusion.from_config({**net.config, "latent_time_covariate": "interval_years"})
-    timed.load_state_dict(net.state_dict())
+    timed.load_state_dict({**net.state_dict(), "latent_origin": torch.randn(timed.latent_origin.shape)})
     timed.eval()
     tmpl = blob(2)
     kw = dict(num_samples=2, num_inference_steps=3, batch_size=4)
@@ -287,7 +288,7 @@ def test_latent_time_covariate_scales_the_sample_by_the_interval(parts):
     per_time = IGGSampler(ae, timed, te, progress=False).sample(tmpl, ["grows", "shrinks"], cov,
                                                                 generator=torch.Generator().manual_seed(3), **kw)
     factor = torch.tensor([3.0, 3.0, 0.25, 0.25]).view(-1, 1, 1, 1, 1)  # 0.1 years is floored at 0.25
-    assert torch.allclose(per_time.latents, plain.latents * factor, atol=1e-5)
+    assert torch.allclose(per_time.latents, timed.latent_origin + plain.latents * factor, atol=1e-5)
     band = IGGSampler(ae, timed, te, progress=False).confidence(
         tmpl[0], "grows", {"interval_years": 3.0, "age": 70}, num_samples=2, batch_size=2, num_inference_steps=3)
     assert band.mean.shape == (4, 1, *S)

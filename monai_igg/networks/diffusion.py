@@ -109,7 +109,9 @@ class LatentGeodesicDiffusion(nn.Module):
             ``"interval_years"``), or None. With it the network models the latent geodesic per unit of that
             time: :meth:`normalize` divides each latent by its pair's value (floored at ``latent_time_floor``)
             and :meth:`denormalize` multiplies it back, so the sampler returns ``tau * z`` for a request of
-            interval ``tau``. Given the covariate this is an exact change of variables. Why: a geodesic
+            interval ``tau``; more exactly, the network models ``(z - origin) / tau``, with ``origin`` (a buffer
+            ``latent_origin`` of one latent geodesic's shape) the latent of no change, which the encoder does not
+            map to zero (see :meth:`fit_normalization`). Given the covariate this is an exact change of variables. Why: a geodesic
             reached in time ``tau`` is the geodesic of ``tau * v0`` reached in time 1, so the latent grows
             about in proportion to the interval; without the division the network has to learn that growth
             from one covariate token, and a network trained on a few dozen subjects under-does it (the
@@ -306,6 +308,9 @@ class LatentGeodesicDiffusion(nn.Module):
         self.register_buffer("normalization_fitted", torch.zeros((), dtype=torch.bool))
         # max |normalised training latent|: the sampler clips predicted z_0 to (a margin of) this range
         self.register_buffer("latent_bound", torch.zeros(()))
+        if self.latent_time_covariate is not None:
+            # the latent of "no change" (interval 0), subtracted before the division by the interval
+            self.register_buffer("latent_origin", torch.zeros(f, c, *latent_shape))
         # (min, max) of each continuous covariate over the training pairs, so that a request outside the
         # range the model has seen can be flagged at sampling time; (inf, -inf) = unknown / categorical
         n_cov = len(covariates) if covariates else 0
@@ -337,7 +342,8 @@ class LatentGeodesicDiffusion(nn.Module):
     # ------------------------------------------------------------------ normalisation
     @torch.no_grad()
     def fit_normalization(self, latents: torch.Tensor, templates: torch.Tensor | None = None,
-                          eps: float = 1e-6, covariates: torch.Tensor | None = None) -> None:
+                          eps: float = 1e-6, covariates: torch.Tensor | None = None,
+                          origin: torch.Tensor | None = None) -> None:
         """Fit the per-channel latent shift/scale (and the template-gradient scale).
 
         Args:
@@ -349,11 +355,16 @@ class LatentGeodesicDiffusion(nn.Module):
             eps: floor of the scales.
             covariates: optional training covariates ``(N, K)`` (as from ``CovariateEmbedding.to_tensor``);
                 the range of each continuous one is stored in :attr:`covariate_range`.
+            origin: with ``latent_time_covariate``, the latent geodesic of no change ``(T+1, C, *s)`` (e.g. the
+                autoencoder's encoding of a template paired with itself); None: the intercept at interval 0 of a
+                least-squares line through the training latents against their interval, voxel by voxel.
 
         Raises:
             ValueError: shapes that do not match the model.
         """
         self._check_latents(latents, "latents")
+        if self.latent_time_covariate is not None:
+            self.latent_origin.copy_(self._fit_origin(latents, covariates, origin))
         latents = self.per_unit_time(latents, covariates)
         dims = [0, 1] + list(range(3, latents.ndim))
         self.latent_shift.copy_(latents.mean(dim=dims).to(self.latent_shift))
@@ -415,26 +426,42 @@ class LatentGeodesicDiffusion(nn.Module):
                              f"rows {rows[:10]} do not give: say the interval (e.g. '4 years later').")
         return tau.clamp_min(self.latent_time_floor)
 
+    def _fit_origin(self, latents: torch.Tensor, covariates: torch.Tensor | None,
+                    origin: torch.Tensor | None) -> torch.Tensor:
+        shape = tuple(self.latent_origin.shape)
+        if origin is not None:
+            if tuple(origin.shape) != shape:
+                raise ValueError(f"origin must be one latent geodesic {shape}, got shape {tuple(origin.shape)}.")
+            return origin.to(self.latent_origin)
+        tau = self.time_factor(covariates).to(torch.float64)
+        if tau.numel() < 2 or float(tau.std()) == 0.0:
+            raise ValueError("fitting the latent origin needs training pairs of at least two intervals (or pass "
+                             "origin=, e.g. the encoding of a template paired with itself).")
+        flat = latents.reshape(latents.shape[0], -1).to(torch.float64)
+        t0 = tau - tau.mean()
+        slope = (t0[:, None] * (flat - flat.mean(0))).sum(0) / (t0 * t0).sum()
+        return (flat.mean(0) - slope * tau.mean()).reshape(shape).to(self.latent_origin)
+
     def per_unit_time(self, z: torch.Tensor, covariates: torch.Tensor | None) -> torch.Tensor:
-        """``z / time_factor(covariates)`` (``z`` unchanged without ``latent_time_covariate``)."""
+        """``(z - latent_origin) / time_factor(covariates)`` (``z`` unchanged without ``latent_time_covariate``)."""
         tau = self.time_factor(covariates)
         if tau is None:
             return z
-        return z / tau.to(z).view(-1, *([1] * (z.ndim - 1)))
+        return (z - self.latent_origin.to(z)) / tau.to(z).view(-1, *([1] * (z.ndim - 1)))
 
     def _standardise(self, z: torch.Tensor) -> torch.Tensor:
         return (z - self.latent_shift.view(self._stat_shape(z))) / self.latent_scale.view(self._stat_shape(z))
 
     def normalize(self, z: torch.Tensor, covariates: torch.Tensor | None = None) -> torch.Tensor:
-        """``(z / tau - shift) / scale`` per channel, ``tau`` = :meth:`time_factor` (1 without
-        ``latent_time_covariate``); ``z`` is ``(B, T+1, C, *s)``, ``covariates`` ``(B, K)``."""
+        """``((z - origin) / tau - shift) / scale`` per channel, ``tau`` = :meth:`time_factor` (without
+        ``latent_time_covariate``: ``(z - shift) / scale``); ``z`` is ``(B, T+1, C, *s)``, ``covariates`` ``(B, K)``."""
         return self._standardise(self.per_unit_time(z, covariates))
 
     def denormalize(self, z: torch.Tensor, covariates: torch.Tensor | None = None) -> torch.Tensor:
         """Inverse of :meth:`normalize`."""
         z = z * self.latent_scale.view(self._stat_shape(z)) + self.latent_shift.view(self._stat_shape(z))
         tau = self.time_factor(covariates)
-        return z if tau is None else z * tau.to(z).view(-1, *([1] * (z.ndim - 1)))
+        return z if tau is None else self.latent_origin.to(z) + z * tau.to(z).view(-1, *([1] * (z.ndim - 1)))
 
     # ------------------------------------------------------------------ checks
     def _check_latents(self, x: torch.Tensor, name: str = "x") -> None:
