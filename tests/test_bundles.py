@@ -112,6 +112,8 @@ def _tiny(bundle: str) -> dict:
             "prediction_type": "v_prediction",
             "context_to_timestep": False,
             "covariate_drop_prob": 0.5,
+            # the 3D bundle's network models the change per year, as its quick configuration does
+            "latent_time_covariate": "interval_years" if bundle == "igg_brain_mri_3d" else None,
         },
         "diffusion_training": {
             "max_epochs": 2,

@@ -9,5 +9,5 @@ large_files:
     hash_type: "md5"
   - path: "models/model.pt"
     url: ""
-    hash_val: "2676fe62603d89115d70118f3bd5e879"
+    hash_val: "1510c6027b3f556c2e161f07267d9477"
     hash_type: "md5"
