@@ -394,11 +394,13 @@ def build_stage2_trainer(
         data = train_loader.dataset if isinstance(train_loader, DataLoader) else train_loader
         if not isinstance(data, LatentDataset):
             raise ValueError("fit_normalization needs a LatentDataset (or its DataLoader), or a fitted network.")
+        # a network that models the change per unit time also takes the latent of no change (others, e.g. the
+        # VDM baseline's, have no such argument)
+        timed = getattr(core, "latent_time_covariate", None) is not None
         core.fit_normalization(
             data.latents.to(device), data.templates.to(device),
             covariates=None if data.covariates is None else data.covariates.to(device),
-            origin=_no_change_latent(autoencoder, data.templates, device)
-            if getattr(core, "latent_time_covariate", None) is not None else None,
+            **({"origin": _no_change_latent(autoencoder, data.templates, device)} if timed else {}),
         )
     loader = _as_loader(train_loader, batch_size, True, num_workers)
     if optimizer is None:
