@@ -106,19 +106,16 @@ class LatentGeodesicDiffusion(nn.Module):
             their null tokens) to the UNet's timestep embedding, so that the instruction modulates every
             ResNet block (as Imagen adds its pooled text embedding), not only the cross-attention levels.
         latent_time_covariate: the name of a continuous covariate that measures the time a geodesic spans (e.g.
-            ``"interval_years"``), or None. With it the network models the latent geodesic per unit of that
-            time: :meth:`normalize` divides each latent by its pair's value (floored at ``latent_time_floor``)
-            and :meth:`denormalize` multiplies it back, so the sampler returns ``tau * z`` for a request of
-            interval ``tau``; more exactly, the network models ``(z - origin) / tau``, with ``origin`` (a buffer
-            ``latent_origin`` of one latent geodesic's shape) the latent of no change, which the encoder does not
-            map to zero (see :meth:`fit_normalization`). Given the covariate this is an exact change of variables. Why: a geodesic
-            reached in time ``tau`` is the geodesic of ``tau * v0`` reached in time 1, so the latent grows
-            about in proportion to the interval; without the division the network has to learn that growth
-            from one covariate token, and a network trained on a few dozen subjects under-does it (the
-            change comes out shrunk towards that of the average interval). The network then learns the
-            rate, which varies far less between pairs.
-        latent_time_floor: the smallest divisor (a pair of interval 0 is the identity; its latent stays as is
-            up to this factor).
+            ``"interval_years"``), or None. With it the network models the change per unit of that time,
+            ``(z - origin) / tau``: ``origin`` (buffer ``latent_origin``) is the latent of no change, which the
+            encoder does not map to zero, and ``tau`` the pair's value of the covariate (:meth:`time_factor`).
+            :meth:`normalize` applies it and :meth:`denormalize` undoes it, so the sampler returns
+            ``origin + tau * sample``: an exact change of variables given the covariate. Why: a geodesic reached
+            in time ``tau`` is that of ``tau * v0`` reached in time 1, so the change grows about in proportion
+            to the interval, and without the division the network has to learn that growth from one covariate
+            token. In the 3D bundle it raised the rank correlation of the sampled change with the true one over
+            intervals and diagnoses from 0.965 to 0.993.
+        latent_time_floor: the smallest ``tau`` (so a pair of interval 0 is no division by zero).
         prediction_type: what the network predicts, as MONAI's schedulers name it: ``"v_prediction"``
             (default, ``v = sqrt(a) eps - sqrt(1 - a) z_0``), ``"epsilon"`` (the paper's choice) or
             ``"sample"`` (``z_0``). Why v by default: with the cosine schedule at T = 500 ``alpha_bar`` at
@@ -348,8 +345,7 @@ class LatentGeodesicDiffusion(nn.Module):
 
         Args:
             latents: training latent geodesics ``(N, T+1, C, *s)`` (un-normalised; with ``latent_time_covariate``
-                divided by their :meth:`time_factor` first, so the statistics are those of the change per unit
-                time).
+                the statistics are those of :meth:`per_unit_time`, after the origin is fitted).
             templates: optional training templates ``(N, image_channels, *S)``; their gradient's std
                 becomes the template-condition scale.
             eps: floor of the scales.
