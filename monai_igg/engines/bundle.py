@@ -353,13 +353,14 @@ def latent_dataset(
     batch_size: int = 8,
     cache_file: PathLike | None = None,
     progress: bool = False,
+    refinement: Any = None,
 ):
     """Latent geodesics of ``dataset`` by the frozen autoencoder (rank 0 first: it writes the cache).
 
     Args:
         autoencoder: the trained stage-1 model.
         dataset: a dataset of ``source`` / ``target`` / ``text`` / covariate items; None gives None.
-        text_encoder, covariates, device, batch_size, cache_file, progress: see
+        text_encoder, covariates, device, batch_size, cache_file, progress, refinement: see
             :func:`monai_igg.engines.stage2.compute_latents`.
 
     Returns:
@@ -379,6 +380,7 @@ def latent_dataset(
         batch_size=batch_size,
         cache_file=cache_file,
         progress=progress,
+        refinement=refinement,
     )
 
 

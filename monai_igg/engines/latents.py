@@ -24,6 +24,7 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
 from monai_igg.engines.checkpoint import atomic_torch_save, load_checkpoint_file
+from monai_igg.engines.refinement import LatentRefinement
 from monai_igg.networks.text import (
     CovariateEmbedding,
     CovariateSpec,
@@ -32,7 +33,7 @@ from monai_igg.networks.text import (
     covariates_to_tensor,
 )
 
-__all__ = ["LatentDataset", "compute_latents", "autoencoder_fingerprint"]
+__all__ = ["LatentDataset", "LatentRefinement", "compute_latents", "autoencoder_fingerprint", "no_change_latent"]
 
 logger = logging.getLogger(__name__)
 
@@ -53,12 +54,14 @@ class LatentDataset(Dataset):
         texts: N strings.
         text: the :class:`TextEmbedding` of the N texts (one common token length).
         covariates: ``(N, K)`` or ``None``.
-        fingerprint: identifies the autoencoder that produced the latents.
+        fingerprint: identifies the autoencoder (and the refinement) that produced the latents.
+        no_change: ``(T+1, C, *s)``, the latent geodesic of no change made the same way as ``latents`` (the mean
+            over a few templates paired with themselves), or None.
     """
 
     def __init__(self, latents: torch.Tensor, templates: torch.Tensor, targets: torch.Tensor,
                  texts: Sequence[str], text: TextEmbedding, covariates: torch.Tensor | None = None,
-                 fingerprint: str = "") -> None:
+                 fingerprint: str = "", no_change: torch.Tensor | None = None) -> None:
         n = latents.shape[0]
         sizes = {"templates": templates.shape[0], "targets": targets.shape[0], "texts": len(texts),
                  "text": text.batch_size}
@@ -70,6 +73,10 @@ class LatentDataset(Dataset):
         self.latents, self.templates, self.targets = latents, templates, targets
         self.texts, self.text, self.covariates = list(texts), text, covariates
         self.fingerprint = fingerprint
+        if no_change is not None and tuple(no_change.shape) != tuple(latents.shape[1:]):
+            raise ValueError(f"no_change must have the shape of one latent {tuple(latents.shape[1:])}, "
+                             f"got {tuple(no_change.shape)}.")
+        self.no_change = no_change
 
     def __len__(self) -> int:
         return int(self.latents.shape[0])
@@ -88,13 +95,14 @@ class LatentDataset(Dataset):
         return LatentDataset(
             self.latents[idx], self.templates[idx], self.targets[idx], [self.texts[i] for i in idx.tolist()],
             self.text[idx], None if self.covariates is None else self.covariates[idx], self.fingerprint,
+            self.no_change,
         )
 
     def state(self) -> dict[str, Any]:
         return {
             "latents": self.latents, "templates": self.templates, "targets": self.targets, "texts": self.texts,
             "text_tokens": self.text.tokens, "text_mask": self.text.mask, "text_pooled": self.text.pooled,
-            "covariates": self.covariates, "fingerprint": self.fingerprint,
+            "covariates": self.covariates, "fingerprint": self.fingerprint, "no_change": self.no_change,
         }
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -117,7 +125,7 @@ class LatentDataset(Dataset):
         s = load_checkpoint_file(path, map_location="cpu", required_keys=need, kind="latent cache")
         return cls(s["latents"], s["templates"], s["targets"], s["texts"],
                    TextEmbedding(s["text_tokens"], s["text_mask"], s["text_pooled"]), s.get("covariates"),
-                   s.get("fingerprint", ""))
+                   s.get("fingerprint", ""), s.get("no_change"))
 
 
 def autoencoder_fingerprint(autoencoder: nn.Module) -> str:
@@ -156,6 +164,7 @@ def compute_latents(
     text_length: int | None = None,
     cache_file: str | os.PathLike | None = None,
     progress: bool = True,
+    refinement: LatentRefinement | None = None,
 ) -> LatentDataset:
     """Encode every training pair once with the frozen stage-1 autoencoder.
 
@@ -175,6 +184,10 @@ def compute_latents(
             instead of recomputing; otherwise (also when it is unreadable, with a warning naming it) it is
             written, atomically.
         progress: progress bar.
+        refinement: refine every pair's ``z0`` on the pair before propagating it
+            (:class:`~monai_igg.engines.refinement.LatentRefinement`, semi-amortised encoding); the dataset's
+            ``no_change`` latent is then made the same way, from a few templates paired with themselves. None:
+            the encoder's ``z0``.
 
     Returns:
         :class:`LatentDataset`.
@@ -183,6 +196,8 @@ def compute_latents(
         ValueError: missing keys, a text that is not a string, or an empty dataset.
     """
     fingerprint = autoencoder_fingerprint(autoencoder)
+    if refinement is not None:
+        fingerprint = refinement.fingerprint(fingerprint)
     if cache_file is not None and Path(cache_file).is_file():
         try:
             cached: LatentDataset | None = LatentDataset.load(cache_file)
@@ -197,7 +212,8 @@ def compute_latents(
             logger.info("latents loaded from cache %s", cache_file)
             return cached
         if cached is not None:
-            logger.info("latent cache %s is stale (other autoencoder or data size); recomputing", cache_file)
+            logger.info("latent cache %s is stale (other autoencoder, refinement or data size); recomputing",
+                        cache_file)
     specs = None
     if isinstance(covariates, CovariateEmbedding):
         specs = covariates.specs
@@ -206,13 +222,20 @@ def compute_latents(
     autoencoder = autoencoder.to(device).eval()
     lat, tmpl, targ, cov = [], [], [], []
     texts: list[str] = []
-    for batch in tqdm(_as_loader(data, batch_size), desc="stage-2 latents", disable=not progress):
+    desc = "stage-2 latents" if refinement is None else f"stage-2 latents ({refinement.iterations} refinement steps)"
+    pool = data.dataset if isinstance(data, DataLoader) else data
+    n_items = len(pool) if hasattr(pool, "__len__") else None
+    # logged whatever ``progress`` is: with refinement this takes minutes on a 3D cohort
+    logger.info("%s: encoding %s pairs%s", desc, n_items if n_items is not None else "the",
+                "" if cache_file is None else f" (cache {cache_file})")
+    for batch in tqdm(_as_loader(data, batch_size), desc=desc, disable=not progress):
         for key in (source_key, target_key):
             if key not in batch:
                 raise ValueError(f"data items need key {key!r}, got keys {sorted(batch)}.")
         src = _plain(batch[source_key]).to(device, torch.float32)
         tgt = _plain(batch[target_key]).to(device, torch.float32)
-        z = autoencoder.propagate(autoencoder.encode(src, tgt))
+        z0 = autoencoder.encode(src, tgt) if refinement is None else refinement(autoencoder, src, tgt)
+        z = autoencoder.propagate(z0)
         lat.append(z.cpu())
         tmpl.append(src.cpu())
         targ.append(tgt.cpu())
@@ -242,11 +265,42 @@ def compute_latents(
         text = text_encoder.encode(texts)
     if text_length is not None:
         text = text.fit_length(text_length)
-    ds = LatentDataset(torch.cat(lat), torch.cat(tmpl), torch.cat(targ), texts, text,
-                       torch.cat(cov) if specs is not None else None, fingerprint)
+    templates = torch.cat(tmpl)
+    no_change = None
+    if refinement is not None:
+        no_change = no_change_latent(autoencoder, templates, device, refinement=refinement).cpu()
+    ds = LatentDataset(torch.cat(lat), templates, torch.cat(targ), texts, text,
+                       torch.cat(cov) if specs is not None else None, fingerprint, no_change)
     if cache_file is not None:
         ds.save(cache_file)
     return ds
+
+
+@torch.no_grad()
+def no_change_latent(autoencoder: nn.Module, templates: torch.Tensor, device: torch.device | str = "cpu",
+                     num_templates: int = 8, refinement: LatentRefinement | None = None) -> torch.Tensor:
+    """The latent geodesic of no change: the mean over a few templates, each paired with itself.
+
+    The encoder does not map a pair without change to zero, so a model of the change per unit time needs this
+    reference (:meth:`~monai_igg.networks.LatentGeodesicDiffusion.fit_normalization` ``origin``).
+
+    Args:
+        autoencoder: the stage-1 model.
+        templates: ``(N, C_img, *S)``; ``num_templates`` of them, evenly spaced, are used.
+        device: where the autoencoder runs.
+        num_templates: how many templates.
+        refinement: refine each ``z0`` as the training latents were.
+
+    Returns:
+        ``(T+1, C, *s)``.
+    """
+    autoencoder = autoencoder.to(device).eval()
+    pick = torch.linspace(0, templates.shape[0] - 1, min(num_templates, templates.shape[0])).round().long()
+    z = []
+    for t in templates[pick].to(device, torch.float32):
+        z0 = autoencoder.encode(t[None], t[None]) if refinement is None else refinement(autoencoder, t[None], t[None])
+        z.append(autoencoder.propagate(z0)[0])
+    return torch.stack(z).mean(0)
 
 
 def _batch_conditions(batch: Mapping[str, Any], device: torch.device) -> tuple[Any, TextEmbedding | None, Any]:

@@ -60,6 +60,7 @@ from monai_igg.engines.latents import (  # noqa: F401  (names of this module bef
     _text_for,
     autoencoder_fingerprint,
     compute_latents,
+    no_change_latent,
 )
 from monai_igg.engines.sampler import IGGSampler
 from monai_igg.engines.stage2_validation import Stage2Evaluator
@@ -299,18 +300,12 @@ def _as_loader(data: Any, batch_size: int, shuffle: bool, num_workers: int = 0) 
     return DataLoader(data, batch_size=batch_size, shuffle=shuffle, num_workers=num_workers)
 
 
-@torch.no_grad()
-def _no_change_latent(autoencoder: nn.Module | None, templates: torch.Tensor, device: Any,
-                      num_templates: int = 8) -> torch.Tensor | None:
-    """The mean latent geodesic of a few training templates paired with themselves (the latent of no change), or
-    None without an autoencoder (the diffusion then fits it as the latents' intercept at interval 0)."""
-    if autoencoder is None:
-        return None
-    autoencoder.eval()
-    pick = torch.linspace(0, templates.shape[0] - 1, min(num_templates, templates.shape[0])).round().long()
-    z = [autoencoder.propagate(autoencoder.encode(t[None], t[None]))[0]
-         for t in templates[pick].to(device, torch.float32)]
-    return torch.stack(z).mean(0)
+def _no_change_latent(autoencoder: nn.Module | None, data: LatentDataset, device: Any) -> torch.Tensor | None:
+    """The dataset's own latent of no change (made like its latents), else the autoencoder's from a few templates,
+    else None (the diffusion then fits it as the latents' intercept at interval 0)."""
+    if data.no_change is not None:
+        return data.no_change.to(device)
+    return None if autoencoder is None else no_change_latent(autoencoder, data.templates, device)
 
 
 def build_stage2_trainer(
@@ -400,7 +395,7 @@ def build_stage2_trainer(
         core.fit_normalization(
             data.latents.to(device), data.templates.to(device),
             covariates=None if data.covariates is None else data.covariates.to(device),
-            **({"origin": _no_change_latent(autoencoder, data.templates, device)} if timed else {}),
+            **({"origin": _no_change_latent(autoencoder, data, device)} if timed else {}),
         )
     loader = _as_loader(train_loader, batch_size, True, num_workers)
     if optimizer is None:
