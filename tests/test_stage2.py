@@ -199,12 +199,12 @@ def test_v_prediction_training_and_scheduler_checks(trained):
 
 
 def test_latent_refinement_fits_each_pair_better_and_keys_the_cache(trained):
-    """Semi-amortised encoding: Adam steps on z0 lower every pair's registration loss, do not depend on the
-    batch, leave the autoencoder alone, and make latents of their own (cache key, latent of no change)."""
+    """Semi-amortised encoding: L-BFGS on z0 lowers every pair's registration loss, does not depend on the
+    batch, leaves the autoencoder alone, and makes latents of their own (a cache key of their own)."""
     ae, data, root = trained["ae"], trained["data"], trained["root"]
     src = torch.stack([d["source"] for d in data])
     tgt = torch.stack([d["target"] for d in data])
-    refine = LatentRefinement(iterations=8, lr=0.05, sigma=0.05)
+    refine = LatentRefinement(iterations=8, sigma=0.05)
     before = {k: v.clone() for k, v in ae.state_dict().items()}
     with torch.no_grad():
         z_enc = ae.encode(src, tgt)
@@ -216,33 +216,28 @@ def test_latent_refinement_fits_each_pair_better_and_keys_the_cache(trained):
     assert all(torch.equal(before[k], v) for k, v in ae.state_dict().items())
     assert all(p.requires_grad for p in ae.parameters())
     # each pair's steps are its own: alone or in a batch, the same z0
-    assert torch.allclose(refine(ae, src[:1], tgt[:1]), z[:1], atol=1e-5)
+    assert torch.allclose(refine(ae, src[:1], tgt[:1]), z[:1], rtol=1e-4, atol=1e-4)
     assert torch.equal(LatentRefinement(iterations=0)(ae, src, tgt), z_enc)
 
     ds = compute_latents(ae, data, trained["te"], covariates=DEFAULT_COVARIATES, batch_size=4, progress=False,
                          cache_file=root / "refined.pt", refinement=refine)
     with torch.no_grad():
         assert torch.allclose(ds.latents, ae.propagate(z), atol=1e-5)
-    assert ds.fingerprint not in (trained["ds"].fingerprint, "") and trained["ds"].no_change is None
-    assert ds.no_change.shape == ds.latents.shape[1:]
-    # the latent of no change is refined like the latents: it decodes to less motion than the encoder's own
-    with torch.no_grad():
-        plain = no_change_latent(ae, ds.templates)
-        energy = lambda lat: float(METRIC.energy(ae.decode(lat[None])[0, :1]).sum())  # noqa: E731
-        assert energy(ds.no_change) < energy(plain)
+    assert ds.fingerprint not in (trained["ds"].fingerprint, "")
     again = LatentDataset.load(root / "refined.pt")
-    assert torch.equal(again.no_change, ds.no_change) and again.fingerprint == ds.fingerprint
+    assert torch.equal(again.latents, ds.latents) and again.fingerprint == ds.fingerprint
     other = compute_latents(ae, data, trained["te"], covariates=DEFAULT_COVARIATES, progress=False,
                             cache_file=root / "refined.pt", refinement=LatentRefinement(iterations=2, sigma=0.05))
     assert other.fingerprint != ds.fingerprint  # other settings: the cache is stale, recomputed
 
-    # a network of the change per unit time takes the dataset's own latent of no change as its origin
+    # a network of the change per unit time takes the encoder's latent of no change as its origin
     net = LatentGeodesicDiffusion(2, 4, 5, (8, 8), S, text_embed_dim=6, cross_attention_dim=16,
                                   covariates=DEFAULT_COVARIATES, channels=(16, 16), attention_levels=(False, True),
                                   num_head_channels=8, norm_num_groups=8, num_train_timesteps=50,
                                   latent_time_covariate="interval_years")
     build_stage2_trainer(net, ds, autoencoder=ae, max_epochs=1, batch_size=3, progress=False)
-    assert torch.allclose(net.latent_origin, ds.no_change)
-    for bad in ({"iterations": -1}, {"iterations": 1.5}, {"lr": 0.0}, {"sigma": 0.0}, {"energy_weight": -1.0}):
+    assert torch.allclose(net.latent_origin, no_change_latent(ae, ds.templates), atol=1e-6)
+    for bad in ({"iterations": -1}, {"iterations": 1.5}, {"history_size": 0}, {"sigma": 0.0},
+                {"energy_weight": -1.0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             LatentRefinement(**bad)

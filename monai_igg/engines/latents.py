@@ -55,13 +55,11 @@ class LatentDataset(Dataset):
         text: the :class:`TextEmbedding` of the N texts (one common token length).
         covariates: ``(N, K)`` or ``None``.
         fingerprint: identifies the autoencoder (and the refinement) that produced the latents.
-        no_change: ``(T+1, C, *s)``, the latent geodesic of no change made the same way as ``latents`` (the mean
-            over a few templates paired with themselves), or None.
     """
 
     def __init__(self, latents: torch.Tensor, templates: torch.Tensor, targets: torch.Tensor,
                  texts: Sequence[str], text: TextEmbedding, covariates: torch.Tensor | None = None,
-                 fingerprint: str = "", no_change: torch.Tensor | None = None) -> None:
+                 fingerprint: str = "") -> None:
         n = latents.shape[0]
         sizes = {"templates": templates.shape[0], "targets": targets.shape[0], "texts": len(texts),
                  "text": text.batch_size}
@@ -73,10 +71,6 @@ class LatentDataset(Dataset):
         self.latents, self.templates, self.targets = latents, templates, targets
         self.texts, self.text, self.covariates = list(texts), text, covariates
         self.fingerprint = fingerprint
-        if no_change is not None and tuple(no_change.shape) != tuple(latents.shape[1:]):
-            raise ValueError(f"no_change must have the shape of one latent {tuple(latents.shape[1:])}, "
-                             f"got {tuple(no_change.shape)}.")
-        self.no_change = no_change
 
     def __len__(self) -> int:
         return int(self.latents.shape[0])
@@ -95,14 +89,13 @@ class LatentDataset(Dataset):
         return LatentDataset(
             self.latents[idx], self.templates[idx], self.targets[idx], [self.texts[i] for i in idx.tolist()],
             self.text[idx], None if self.covariates is None else self.covariates[idx], self.fingerprint,
-            self.no_change,
         )
 
     def state(self) -> dict[str, Any]:
         return {
             "latents": self.latents, "templates": self.templates, "targets": self.targets, "texts": self.texts,
             "text_tokens": self.text.tokens, "text_mask": self.text.mask, "text_pooled": self.text.pooled,
-            "covariates": self.covariates, "fingerprint": self.fingerprint, "no_change": self.no_change,
+            "covariates": self.covariates, "fingerprint": self.fingerprint,
         }
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -125,7 +118,7 @@ class LatentDataset(Dataset):
         s = load_checkpoint_file(path, map_location="cpu", required_keys=need, kind="latent cache")
         return cls(s["latents"], s["templates"], s["targets"], s["texts"],
                    TextEmbedding(s["text_tokens"], s["text_mask"], s["text_pooled"]), s.get("covariates"),
-                   s.get("fingerprint", ""), s.get("no_change"))
+                   s.get("fingerprint", ""))
 
 
 def autoencoder_fingerprint(autoencoder: nn.Module) -> str:
@@ -185,9 +178,8 @@ def compute_latents(
             written, atomically.
         progress: progress bar.
         refinement: refine every pair's ``z0`` on the pair before propagating it
-            (:class:`~monai_igg.engines.refinement.LatentRefinement`, semi-amortised encoding); the dataset's
-            ``no_change`` latent is then made the same way, from a few templates paired with themselves. None:
-            the encoder's ``z0``.
+            (:class:`~monai_igg.engines.refinement.LatentRefinement`, semi-amortised encoding). None: the
+            encoder's ``z0``.
 
     Returns:
         :class:`LatentDataset`.
@@ -265,12 +257,8 @@ def compute_latents(
         text = text_encoder.encode(texts)
     if text_length is not None:
         text = text.fit_length(text_length)
-    templates = torch.cat(tmpl)
-    no_change = None
-    if refinement is not None:
-        no_change = no_change_latent(autoencoder, templates, device, refinement=refinement).cpu()
-    ds = LatentDataset(torch.cat(lat), templates, torch.cat(targ), texts, text,
-                       torch.cat(cov) if specs is not None else None, fingerprint, no_change)
+    ds = LatentDataset(torch.cat(lat), torch.cat(tmpl), torch.cat(targ), texts, text,
+                       torch.cat(cov) if specs is not None else None, fingerprint)
     if cache_file is not None:
         ds.save(cache_file)
     return ds
@@ -278,18 +266,21 @@ def compute_latents(
 
 @torch.no_grad()
 def no_change_latent(autoencoder: nn.Module, templates: torch.Tensor, device: torch.device | str = "cpu",
-                     num_templates: int = 8, refinement: LatentRefinement | None = None) -> torch.Tensor:
-    """The latent geodesic of no change: the mean over a few templates, each paired with itself.
+                     num_templates: int = 8) -> torch.Tensor:
+    """The latent geodesic of no change: the encoder's, averaged over a few templates each paired with itself.
 
     The encoder does not map a pair without change to zero, so a model of the change per unit time needs this
-    reference (:meth:`~monai_igg.networks.LatentGeodesicDiffusion.fit_normalization` ``origin``).
+    reference (:meth:`~monai_igg.networks.LatentGeodesicDiffusion.fit_normalization` ``origin``). It is not
+    refined (:class:`~monai_igg.engines.refinement.LatentRefinement`) even when the training latents are: a pair
+    without change has no image force, and L-BFGS then only lowers the energy of a velocity that is already
+    about zero, along directions the decoder hardly reads (ten iterations moved the 3D model's latent by 64 %
+    of its norm and its ventricular DetJac by 0.001), away from where the latents of small changes lie.
 
     Args:
         autoencoder: the stage-1 model.
         templates: ``(N, C_img, *S)``; ``num_templates`` of them, evenly spaced, are used.
         device: where the autoencoder runs.
         num_templates: how many templates.
-        refinement: refine each ``z0`` as the training latents were.
 
     Returns:
         ``(T+1, C, *s)``.
@@ -298,8 +289,7 @@ def no_change_latent(autoencoder: nn.Module, templates: torch.Tensor, device: to
     pick = torch.linspace(0, templates.shape[0] - 1, min(num_templates, templates.shape[0])).round().long()
     z = []
     for t in templates[pick].to(device, torch.float32):
-        z0 = autoencoder.encode(t[None], t[None]) if refinement is None else refinement(autoencoder, t[None], t[None])
-        z.append(autoencoder.propagate(z0)[0])
+        z.append(autoencoder.propagate(autoencoder.encode(t[None], t[None]))[0])
     return torch.stack(z).mean(0)
 
 

@@ -301,10 +301,8 @@ def _as_loader(data: Any, batch_size: int, shuffle: bool, num_workers: int = 0) 
 
 
 def _no_change_latent(autoencoder: nn.Module | None, data: LatentDataset, device: Any) -> torch.Tensor | None:
-    """The dataset's own latent of no change (made like its latents), else the autoencoder's from a few templates,
-    else None (the diffusion then fits it as the latents' intercept at interval 0)."""
-    if data.no_change is not None:
-        return data.no_change.to(device)
+    """The autoencoder's latent of no change from a few training templates, or None without an autoencoder (the
+    diffusion then fits it as the latents' intercept at interval 0)."""
     return None if autoencoder is None else no_change_latent(autoencoder, data.templates, device)
 
 
