@@ -27,6 +27,7 @@ from PIL import Image
 from monai_igg import evaluation
 from monai_igg.data.datalist import PATH_KEYS
 from monai_igg.engines import bundle as glue
+from monai_igg.engines.checks import check_config
 
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLES_DIR = ROOT / "bundles"
@@ -290,6 +291,9 @@ def test_every_config_parses(bundle, config_set):
     for prefix, ids in run_ids.items():
         if config_set.startswith(prefix):
             assert all(i in parser for i in ids), (config_set, [i for i in ids if i not in parser])
+    # the pre-flight key check of `initialize` passes on the files as shipped (an overlay that references a
+    # section the run does not read whole would make it flag that section's other keys)
+    check_config(parser=parser)
 
 
 # The model zoo's 20240725 metadata schema (MONAI-extra-test-data release 0.8.1, the file every zoo

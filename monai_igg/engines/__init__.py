@@ -1,6 +1,7 @@
 """MONAI / ignite engines of IGG: the stage-1 (NeurEPDiff) and stage-2 (latent diffusion) trainers, what they
 share (:mod:`.common`), the stage-1 schedule and validation (:mod:`.stage1_schedule`, :mod:`.stage1_validation`),
-the latent cache and the validation of stage 2 (:mod:`.latents`, :mod:`.stage2_validation`),
+the latent cache, its semi-amortised refinement and the validation of stage 2 (:mod:`.latents`,
+:mod:`.refinement`, :mod:`.stage2_validation`),
 the IGG sampler (paper Alg. 2), writers, crash-safe checkpoint files, inference for the bundles
 (:mod:`.inference`), pre-flight checks (:mod:`.checks`), multi-GPU helpers (:mod:`.distributed`) and the
 glue the bundle configs call (:mod:`.bundle`)."""
@@ -13,6 +14,7 @@ from . import (
     distributed,
     inference,
     latents,
+    refinement,
     sampler,
     stage1,
     stage2,
