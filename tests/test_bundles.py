@@ -340,8 +340,10 @@ def test_bundles_share_one_structure():
                 out |= keys(v, prefix + k + "#")
         return out
 
-    # what only the 3D brain bundle does: a raw scan as --template, futures written on its own grid
-    own = {("igg_brain_mri_3d", "inference.json"): {"native_template", "native_generate", "taper_mm"}}
+    # what only the 3D brain bundle does: a raw scan as --template, futures written on its own grid; its quick
+    # configuration refines the stage-2 latents (the others' latent_refinement is null)
+    own = {("igg_brain_mri_3d", "inference.json"): {"native_template", "native_generate", "taper_mm"},
+           ("igg_brain_mri_3d", "quick.json"): {"latent_refinement#iterations", "latent_refinement#history_size"}}
     for name in ("train.json", "inference.json", "evaluate.json", "multi_gpu_train.json", "quick.json"):
         ref = keys(json.loads((BUNDLES_DIR / BUNDLES[0] / "configs" / name).read_text()))
         for b in BUNDLES[1:]:
