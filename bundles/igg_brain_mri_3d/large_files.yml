@@ -9,5 +9,5 @@ large_files:
     hash_type: "md5"
   - path: "models/model.pt"
     url: ""
-    hash_val: "1510c6027b3f556c2e161f07267d9477"
+    hash_val: "6e8c69d2438a78f31858821a45f0f454"
     hash_type: "md5"
