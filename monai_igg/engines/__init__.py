@@ -31,5 +31,5 @@ from .writers import *  # noqa: F401,F403
 __all__ = [
     *checkpoint.__all__, *common.__all__, *latents.__all__, *stage1.__all__, *stage2.__all__, *sampler.__all__,
     *writers.__all__,
-    "bundle", "checks", "distributed", "inference",
+    "bundle", "checks", "distributed", "inference", "refinement",
 ]

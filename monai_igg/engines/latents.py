@@ -229,6 +229,8 @@ def compute_latents(
         z0 = autoencoder.encode(src, tgt) if refinement is None else refinement(autoencoder, src, tgt)
         z = autoencoder.propagate(z0)
         lat.append(z.cpu())
+        if refinement is not None and not progress:  # minutes without a bar otherwise
+            logger.info("%s: %d of %s pairs", desc, sum(x.shape[0] for x in lat), n_items)
         tmpl.append(src.cpu())
         targ.append(tgt.cpu())
         b = src.shape[0]

@@ -300,12 +300,6 @@ def _as_loader(data: Any, batch_size: int, shuffle: bool, num_workers: int = 0) 
     return DataLoader(data, batch_size=batch_size, shuffle=shuffle, num_workers=num_workers)
 
 
-def _no_change_latent(autoencoder: nn.Module | None, data: LatentDataset, device: Any) -> torch.Tensor | None:
-    """The autoencoder's latent of no change from a few training templates, or None without an autoencoder (the
-    diffusion then fits it as the latents' intercept at interval 0)."""
-    return None if autoencoder is None else no_change_latent(autoencoder, data.templates, device)
-
-
 def build_stage2_trainer(
     network: nn.Module,
     train_loader: LatentDataset | DataLoader,
@@ -388,12 +382,13 @@ def build_stage2_trainer(
         if not isinstance(data, LatentDataset):
             raise ValueError("fit_normalization needs a LatentDataset (or its DataLoader), or a fitted network.")
         # a network that models the change per unit time also takes the latent of no change (others, e.g. the
-        # VDM baseline's, have no such argument)
+        # VDM baseline's, have no such argument); without an autoencoder it is fit as the intercept at interval 0
         timed = getattr(core, "latent_time_covariate", None) is not None
+        origin = no_change_latent(autoencoder, data.templates, device) if timed and autoencoder is not None else None
         core.fit_normalization(
             data.latents.to(device), data.templates.to(device),
             covariates=None if data.covariates is None else data.covariates.to(device),
-            **({"origin": _no_change_latent(autoencoder, data, device)} if timed else {}),
+            **({"origin": origin} if timed else {}),
         )
     loader = _as_loader(train_loader, batch_size, True, num_workers)
     if optimizer is None:
