@@ -123,6 +123,29 @@ def test_first_frame_is_left_out_of_the_pooled_figure():
         band_coverage(samples, truth, first_frame=2)
 
 
+def test_voxels_equal_in_truth_and_every_sample_count_as_covered_in_the_fit_too():
+    """Label-like futures: 60 % of the voxels are the same in the truth and every sample (inside any band, as
+    band_coverage counts them). The fit must aim at the nominal share of all scored voxels, so another set of
+    such pairs is covered at the nominal fraction, not at 0.6 + 0.4 x nominal."""
+    def labelled(seed):
+        samples, truth = _gaussian_pairs(300, 4, spread=0.5, error=1.0, seed=seed)
+        g = torch.Generator().manual_seed(100 + seed)
+        same = torch.rand(truth[:, 1:].shape, generator=g) < 0.6
+        samples[:, :, 1:] = torch.where(same[:, None], torch.ones_like(samples[:, :, 1:]), samples[:, :, 1:])
+        truth[:, 1:] = torch.where(same, torch.ones_like(truth[:, 1:]), truth[:, 1:])
+        return samples, truth
+
+    cal = BandCalibration.fit(*labelled(1))
+    got = band_coverage(*labelled(2), ks=KS, calibration=cal)["coverage"]
+    for c, nominal_k in zip(got, KS):
+        assert c == pytest.approx(nominal_coverage(nominal_k), abs=0.015)
+    with pytest.warns(UserWarning, match="at any width"):  # 80 % equal: k = 1 cannot be reached
+        s, t = labelled(3)
+        s[:, :, 1, ..., :10, :] = 1.0
+        t[:, 1, ..., :10, :] = 1.0
+        BandCalibration.fit(s, t)
+
+
 def test_fit_refuses_any_split_but_validation_and_a_spread_of_zero():
     samples, truth = _gaussian_pairs(10, 4, spread=1.0, error=1.0, seed=6)
     for split in ("test", "training"):

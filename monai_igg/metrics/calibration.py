@@ -68,10 +68,11 @@ def student_band_factor(k: float, num_samples: int) -> float:
     return float(student_t.ppf(0.5 + p / 2, int(num_samples) - 1) * math.sqrt(1 + 1 / int(num_samples)))
 
 
-def _standardised(d: torch.Tensor, s: torch.Tensor, floor: float) -> torch.Tensor:
-    """``d / √(s² + floor²)``, inf where that std is 0 (and ``d > 0``)."""
+def _standardised(d: torch.Tensor, s: torch.Tensor, floor: float, trivial: torch.Tensor) -> torch.Tensor:
+    """``d / √(s² + floor²)``, inf where that std is 0 and ``d > 0``, 0 where ``trivial`` (``d = s = 0``)."""
     scale = torch.sqrt(s * s + floor * floor) if floor > 0 else s
-    return torch.where(scale > 0, d / scale.clamp_min(torch.finfo(torch.float64).tiny), torch.full_like(d, math.inf))
+    z = torch.where(scale > 0, d / scale.clamp_min(torch.finfo(torch.float64).tiny), torch.full_like(d, math.inf))
+    return z.masked_fill(trivial, 0.0)
 
 
 def _floor_candidates(d: torch.Tensor, s: torch.Tensor) -> list[float]:
@@ -195,11 +196,13 @@ class BandCalibration:
     ``num_samples`` samples per pair: a split-conformal half-width per level. The ``floor`` (intensity units) is
     the part of the error the samples do not see at all, e.g. the scanner noise of a real follow-up or the
     autoencoder's own reconstruction error: without it a voxel where all samples agree would need an unbounded
-    width. :meth:`fit` picks it as the floor of the narrowest mean band at k = 2 among a few candidates (0, and
-    quantiles of the error and of the spread); whatever it picks, the quantiles make the band cover the nominal
-    fraction of the validation voxels. :meth:`half_width` interpolates between the levels; for another number
-    of samples K' the samples' std is scaled by the Student-t factors (:func:`student_band_factor`) of K' over K
-    before the floor is added (:meth:`effective_std`). Fit at the K you sample with for the closest figure.
+    width. A voxel where the truth and every sample are equal (most of a label image) is inside the band at any
+    width; it keeps its score of 0 in the quantiles, as :func:`band_coverage` counts it. :meth:`fit` picks the
+    floor of the narrowest mean band at k = 2 among a few candidates (0, and quantiles of the error and of the
+    spread); whatever it picks, the quantiles make the band cover the nominal fraction of the validation voxels.
+    :meth:`half_width` interpolates between the levels; for another number of samples K' the samples' std is
+    scaled by the Student-t factors (:func:`student_band_factor`) of K' over K before the floor is added
+    (:meth:`effective_std`). Fit at the K you sample with for the closest figure.
 
     Attributes:
         ks: the nominal half-widths (Gaussian stds) of the table, increasing.
@@ -285,19 +288,27 @@ class BandCalibration:
         keep = keep.clone()
         keep[:, 0] = False  # the template frame (see band_coverage's first_frame)
         d, s = dist[keep].double(), std[keep].double()
-        trivial = (d == 0) & (s == 0)  # inside at every width: no information on the width
-        d, s = d[~trivial], s[~trivial]
-        if d.numel() == 0:
-            raise ValueError("no voxel of frames 1..T differs from the samples' mean: nothing to calibrate on.")
         if d.numel() > max_voxels:
             g = torch.Generator().manual_seed(int(seed))
             pick = torch.randperm(d.numel(), generator=g)[:max_voxels]
             d, s = d[pick], s[pick]
+        # voxels where the truth equals every sample are inside the band at any width, and band_coverage counts
+        # them so: they stay in the quantiles with a score of 0. (Dropping them would fit the nominal fraction
+        # of the other voxels only, and over-cover by the share of such voxels: 0.82 at k = 1 on the plant's
+        # label images, where most of a leaf is the same in truth and samples.)
+        trivial = (d == 0) & (s == 0)
+        if bool(trivial.all()):
+            raise ValueError("no voxel of frames 1..T differs from the samples' mean: nothing to calibrate on.")
         levels = torch.tensor([nominal_coverage(k) for k in CALIBRATION_KS], dtype=torch.float64)
+        share = float(trivial.double().mean())
+        if share >= nominal_coverage(1.0):
+            warnings.warn(f"the truth equals every sample in {share:.4f} of the voxels: the band covers at least "
+                          f"that fraction at any width, more than the nominal {nominal_coverage(1.0):.4f} at "
+                          "k = 1.", stacklevel=2)
         if floor is None:
             chosen, best = 0.0, math.inf
-            for c in _floor_candidates(d, s):
-                z = _standardised(d, s, c)
+            for c in _floor_candidates(d[~trivial], s[~trivial]):
+                z = _standardised(d, s, c, trivial)
                 q2 = float(torch.quantile(z, nominal_coverage(2.0)))
                 width = q2 * float(torch.sqrt(s**2 + c**2).mean())
                 if math.isfinite(width) and width < best:
@@ -306,9 +317,9 @@ class BandCalibration:
             if not (isinstance(floor, (int, float)) and math.isfinite(floor) and floor >= 0):
                 raise ValueError(f"floor must be None or a finite number >= 0, got {floor!r}.")
             chosen = float(floor)
-        z = _standardised(d, s, chosen)
+        z = _standardised(d, s, chosen, trivial)
         finite = torch.isfinite(z)
-        if not bool(finite.any()):
+        if not bool(finite[~trivial].any()):
             raise ValueError("the samples' std is 0 in every voxel where the truth differs from their mean: no "
                              "half-width covers any of it; draw more samples or check the model.")
         q = torch.quantile(z, levels)
