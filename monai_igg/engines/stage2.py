@@ -373,8 +373,8 @@ def build_stage2_trainer(
             paired with itself (:func:`~monai_igg.engines.latents.no_change_latent`), or ``"intercept"``, the
             training latents' own least-squares intercept at interval 0. Why the choice: refined latents
             (:class:`~monai_igg.engines.refinement.LatentRefinement`) meet at interval 0 away from the encoder's
-            latent of no change (in the 3D bundle 10.2 away with 20 iterations, against a per-year change of
-            5.8), and ``(z - origin) / tau`` turns that offset into a term in ``1 / tau`` that stage 2 must learn.
+            latent of no change, and ``(z - origin) / tau`` turns that offset into a term in ``1 / tau`` that
+            stage 2 must learn (see the 3D bundle's README).
 
     Returns:
         the trainer; ``trainer.ema`` holds the EMA, ``trainer.evaluator`` the validator (or ``None``).
