@@ -128,7 +128,6 @@ def _tiny(bundle: str) -> dict:
             "val_num_inference_steps": 2,
             "val_image_scale": 1.0,
             "val_text_scale": 1.0,
-            "latent_origin": "no_change",
             "grad_clip": None,
             "amp": False,
             "latent_batch_size": 4,

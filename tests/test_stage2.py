@@ -237,17 +237,6 @@ def test_latent_refinement_fits_each_pair_better_and_keys_the_cache(trained):
                                   latent_time_covariate="interval_years")
     build_stage2_trainer(net, ds, autoencoder=ae, max_epochs=1, batch_size=3, progress=False)
     assert torch.allclose(net.latent_origin, no_change_latent(ae, ds.templates), atol=1e-6)
-    # or the training latents' own intercept at interval 0: the least-squares line through them, voxel by voxel
-    net.normalization_fitted.fill_(False)
-    build_stage2_trainer(net, ds, autoencoder=ae, max_epochs=1, batch_size=3, progress=False,
-                         latent_origin="intercept")
-    tau = net.time_factor(ds.covariates).double()
-    design = torch.stack([torch.ones_like(tau), tau], 1)
-    coef = torch.linalg.lstsq(design, ds.latents.reshape(len(tau), -1).double()).solution
-    assert torch.allclose(net.latent_origin.double().flatten(), coef[0], atol=1e-4)
-    assert not torch.allclose(net.latent_origin, no_change_latent(ae, ds.templates), atol=1e-3)
-    with pytest.raises(ValueError, match="latent_origin"):
-        build_stage2_trainer(net, ds, autoencoder=ae, max_epochs=1, progress=False, latent_origin="zero")
     for bad in ({"iterations": -1}, {"iterations": 1.5}, {"history_size": 0}, {"sigma": 0.0},
                 {"energy_weight": -1.0}):
         with pytest.raises(ValueError, match=next(iter(bad))):

@@ -82,9 +82,6 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-#: what :func:`build_stage2_trainer`'s ``latent_origin`` accepts
-LATENT_ORIGINS = ("no_change", "intercept")
-
 def _unwrap(network: nn.Module) -> LatentGeodesicDiffusion:
     return unwrap_network(network, LatentGeodesicDiffusion)  # type: ignore[return-value]
 
@@ -334,7 +331,6 @@ def build_stage2_trainer(
     val_num_inference_steps: int = 20,
     val_image_scale: float = 1.0,
     val_text_scale: float = 1.0,
-    latent_origin: str = "no_change",
 ) -> Stage2Trainer:
     """Assemble a :class:`Stage2Trainer` with checkpointing, resume, validation by sampling and logging.
 
@@ -368,25 +364,16 @@ def build_stage2_trainer(
         batch_size, num_workers: loaders built here from datasets.
         fit_normalization: fit the latent / template normalisation on ``train_loader`` when not yet fitted.
         val_num_inference_steps, val_image_scale, val_text_scale: validation sampling settings.
-        latent_origin: for a network that models the change per unit time (``latent_time_covariate``), the latent
-            of no change that its normalisation subtracts: ``"no_change"``, the encoder's latent of a template
-            paired with itself (:func:`~monai_igg.engines.latents.no_change_latent`), or ``"intercept"``, the
-            training latents' own least-squares intercept at interval 0. Why the choice: refined latents
-            (:class:`~monai_igg.engines.refinement.LatentRefinement`) meet at interval 0 away from the encoder's
-            latent of no change, and ``(z - origin) / tau`` turns that offset into a term in ``1 / tau`` that
-            stage 2 must learn (see the 3D bundle's README).
 
     Returns:
         the trainer; ``trainer.ema`` holds the EMA, ``trainer.evaluator`` the validator (or ``None``).
 
     Raises:
-        ValueError: validation without an autoencoder, intervals < 1, an unknown ``latent_origin``, normalisation
-            to fit without a dataset, an unreadable resume file; FileNotFoundError: a missing resume file.
+        ValueError: validation without an autoencoder, intervals < 1, normalisation to fit without a dataset, an
+            unreadable resume file; FileNotFoundError: a missing resume file.
     """
     if val_interval < 1:
         raise ValueError(f"val_interval must be >= 1, got {val_interval}.")
-    if latent_origin not in LATENT_ORIGINS:
-        raise ValueError(f"latent_origin must be one of {LATENT_ORIGINS}, got {latent_origin!r}.")
     device = torch.device(device)
     network = network.to(device)
     core = _unwrap(network)
@@ -397,8 +384,7 @@ def build_stage2_trainer(
         # a network that models the change per unit time also takes the latent of no change (others, e.g. the
         # VDM baseline's, have no such argument); without an autoencoder it is fit as the intercept at interval 0
         timed = getattr(core, "latent_time_covariate", None) is not None
-        encoder_origin = timed and autoencoder is not None and latent_origin == "no_change"
-        origin = no_change_latent(autoencoder, data.templates, device) if encoder_origin else None
+        origin = no_change_latent(autoencoder, data.templates, device) if timed and autoencoder is not None else None
         core.fit_normalization(
             data.latents.to(device), data.templates.to(device),
             covariates=None if data.covariates is None else data.covariates.to(device),
